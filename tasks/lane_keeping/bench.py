@@ -140,10 +140,14 @@ def main(argv: list[str]) -> int:
         ap.add_argument("--steps", type=int, default=100)
         ap.add_argument("--no-randomization", action="store_true")
         args = ap.parse_args(rest)
-        results = [env_throughput(int(n), args.backend, args.steps, not args.no_randomization) for n in args.envs.split(",")]
-        for r in results:
+        record = {**record_header(argv), "benchmark": "lane_env", "results": []}
+        for n in args.envs.split(","):
+            r = env_throughput(int(n), args.backend, args.steps, not args.no_randomization)
             print(f"{r['num_envs']:>6} envs  {r['env_steps_per_s']:>12,.0f} env-steps/s  (compile {r['compile_s']:.0f} s)", flush=True)
-        record = {**record_header(argv), "benchmark": "lane_env", "results": results}
+            record["results"].append(r)
+            if args.out:  # written after each size, so a run cut short keeps what it measured
+                args.out.parent.mkdir(parents=True, exist_ok=True)
+                args.out.write_text(json.dumps(record, indent=1))
     elif name == "lane_ppo":
         from mjxlab import config as config_lib
 
