@@ -155,3 +155,21 @@ def test_std_is_annealed_and_limit_ramped_in_training():
     state1, m1 = jax.jit(fns.update)(fns.init(jax.random.PRNGKey(0)))
     assert float(m1["ppo/steer_limit_deg"]) == pytest.approx(45.0)
     assert float(jnp.exp(state1.params["params"]["log_std"][0])) == pytest.approx(0.35 + (0.1 - 0.35) * 0.1 / 0.5, rel=1e-4)
+
+
+def test_time_limit_stops_as_at_the_end_with_a_final_checkpoint(tmp_path):
+    from mjxlab.run import loop as loop_lib
+    from mjxlab.run.checkpoint import Checkpointer
+    from mjxlab.run.rundir import RunDir
+
+    cfg = ppo.PPOConfig(num_envs=8, unroll_length=2, num_minibatches=2, total_env_steps=8 * 2 * 6, updates_per_chunk=1)
+    fns = ppo.make_train(cfg, _ToyEnv(8), Net())
+    run = RunDir.create(tmp_path, "toy", cfg)
+    loop = loop_lib.LoopConfig(eval_every_chunks=0, checkpoint_every_chunks=100, progress_bar=False, time_limit_s=1e-6)
+    state, summary = loop_lib.train_ppo(fns, loop, run)
+    # the first chunk passes the limit: one update done, saved as the final checkpoint, not six
+    assert int(state.update[0]) == 1 and summary["stopped_at_time_limit_s"] == 1e-6
+    assert [r["update"] for r in run.read_metrics()] == [1]
+    ckpt = Checkpointer(run.checkpoints)
+    assert ckpt.latest_step() == 1
+    ckpt.close()

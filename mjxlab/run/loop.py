@@ -32,6 +32,7 @@ class LoopConfig:
     checkpoint_every_chunks: int = 5
     max_to_keep: int = 3
     progress_bar: bool = True
+    time_limit_s: float = 0.0  # stop (eval, checkpoint, plots as at the end) after the chunk that passes it; 0: none
 
 
 # What a checkpoint holds: the learner, not the (re-creatable, large) env batch.
@@ -120,7 +121,8 @@ def train_ppo(
             row = {k: float(np.mean(v)) for k, v in metrics.items() if k != "ppo/finite"}
             row["wall_clock_s"] = wall_offset + time.time() - started
             row["update"] = int(state.update[0])
-            is_last = chunk_index == total_chunks - 1
+            out_of_time = bool(loop.time_limit_s) and wall_offset + time.time() - started >= loop.time_limit_s
+            is_last = chunk_index == total_chunks - 1 or out_of_time
             if evaluate is not None and (is_last or (loop.eval_every_chunks and (chunk_index + 1) % loop.eval_every_chunks == 0)):
                 row.update(evaluate(state, chunk_index))
             logger.log(env_steps(), row)
@@ -129,6 +131,11 @@ def train_ppo(
                 bar[0].update(bar[1], advance=1, status=f"steps {env_steps():,}  progress {row.get('train/progress', float('nan')):.2f}")
             if is_last or (chunk_index + 1) % loop.checkpoint_every_chunks == 0:
                 save("periodic" if not is_last else "final")
+            if out_of_time:
+                summary["stopped_at_time_limit_s"] = loop.time_limit_s
+                print(f"time limit of {loop.time_limit_s:.0f} s reached after update {int(state.update[0])} "
+                      f"({env_steps():,} env steps); stopping as at the end")
+                break
     except KeyboardInterrupt:
         save("interrupted")
         print(f"\ninterrupted: checkpoint saved at update {int(state.update[0])}; resume with `mjxlab train --resume {run.path}`")
