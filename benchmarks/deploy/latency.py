@@ -158,8 +158,11 @@ def stats_ms(times_ms: list[float]) -> dict:
             "mean_ms": float(a.mean()), "max_ms": float(a.max())}
 
 
-def inference_latency(models: dict[str, Path], frames: np.ndarray, runs: int, block: int = 250) -> dict:
-    """Single-frame `session.run` times per model, interleaved in blocks, one intra-op thread."""
+def inference_latency(models: dict[str, Path], frames: np.ndarray, runs: int, block: int = 250, rewarm: int = 20) -> dict:
+    """Single-frame `session.run` times per model, interleaved in blocks, one intra-op thread.
+
+    Interleaving makes changing background load hit every model alike; `rewarm` untimed runs
+    after each switch keep the other model's eviction of the caches out of the figures."""
     from mjxlab_deploy.policy import load_session
 
     sessions = {name: load_session(path, threads=1) for name, path in models.items()}
@@ -170,6 +173,8 @@ def inference_latency(models: dict[str, Path], frames: np.ndarray, runs: int, bl
     load_before = loadavg()
     for start in range(0, runs, block):
         for name, s in sessions.items():
+            for i in range(rewarm):  # untimed: the robot runs one model, never a switch from another
+                s.run(None, {"obs": frames[i % len(frames)][None]})
             for i in range(start, min(start + block, runs)):
                 x = frames[i % len(frames)][None]
                 t = time.perf_counter_ns()
@@ -289,7 +294,7 @@ def main(argv: list[str] | None = None) -> dict:
     }
     rt_runtime = Path("/proc/sys/kernel/sched_rt_runtime_us")
     doc["notes"] = [
-        "inference_1thread: one frame per session.run, back to back (warm caches); goal p99 <= 2 ms is on the normal-scheduling fp32 figure",
+        "inference_1thread: one frame per session.run, back to back (warm caches; fp32 and int8 alternate in blocks of 250 timed runs, each block after 20 untimed ones); goal p99 <= 2 ms is on the normal-scheduling fp32 figure",
         "inference under SCHED_FIFO runs busy for seconds, so the kernel's RT throttling (sched_rt_runtime_us="
         f"{rt_runtime.read_text().strip() if rt_runtime.exists() else '?'}) parks it ~50 ms per second: that sets its max_ms, not the model",
         "control_loop_10hz: jitter = cycle start - its deadline t0 + k*100 ms (cycle 0 excluded: it defines t0); the runner sleeps to "
