@@ -74,6 +74,17 @@ def test_training_writes_a_complete_run_directory(trained):
     assert (run / "eval" / "eval_seed0_failure_histogram.png").exists() and (run / "eval" / "eval_rollout.gif").exists()
 
 
+def test_sweep_summary_reads_the_seeds_of_a_vmapped_run(trained, tmp_path):
+    proc = mjxlab("sweep", "--summarise", str(trained), "--out", str(tmp_path), cwd=tmp_path)
+    assert "| all runs | 1 | 2 |" in proc.stdout
+    table = json.loads((tmp_path / "summary.json").read_text())
+    assert [s["seed"] for s in table["seeds"]] == [0, 1]  # per-seed values from one run directory
+    rows = read_jsonl(trained / "metrics.jsonl")
+    assert [s["last eval/progress_median"] for s in table["seeds"]] == pytest.approx(rows[-1]["eval/progress_median_per_seed"])
+    assert table["seeds"][0]["env steps"] == 6 * 64  # per seed, not summed over the two
+    assert (tmp_path / "summary.png").exists()
+
+
 def test_eval_cli_reads_the_checkpoint(trained):
     proc = mjxlab("eval", str(trained), "--no-video", cwd=trained.parent.parent)
     summary = json.loads(proc.stdout[proc.stdout.index("{"):])

@@ -1,6 +1,7 @@
 """Squashed-Gaussian PPO: the density, the schedules, GAE, and one real update."""
 
 import math
+from dataclasses import replace
 
 import jax
 import jax.numpy as jnp
@@ -173,3 +174,27 @@ def test_time_limit_stops_as_at_the_end_with_a_final_checkpoint(tmp_path):
     ckpt = Checkpointer(run.checkpoints)
     assert ckpt.latest_step() == 1
     ckpt.close()
+
+
+@pytest.mark.parametrize("how", ["global", "per_env"])
+def test_minibatches_hold_every_sample_once(how):
+    steps, envs, m = 8, 6, 4
+    sample = jnp.arange(steps * envs).reshape(steps, envs)  # sample id = t * envs + env
+    env_of = jnp.broadcast_to(jnp.arange(envs), (steps, envs))
+    ids, env_ids = ppo.split_minibatches((sample, env_of), jax.random.PRNGKey(0), how, m)
+    assert ids.shape == (m, steps * envs // m)
+    assert sorted(np.asarray(ids).ravel().tolist()) == list(range(steps * envs))
+    np.testing.assert_array_equal(env_ids, np.asarray(ids) % envs)  # leaves stay aligned
+    if how == "per_env":  # every minibatch: every env, at steps // m of its steps
+        for mb in np.asarray(env_ids):
+            assert np.bincount(mb, minlength=envs).tolist() == [steps // m] * envs
+
+
+def test_per_env_minibatches_learn_the_toy_task_too(toy_run):
+    cfg, _, first, _, metrics = toy_run
+    fns = ppo.make_train(replace(cfg, minibatch_split="per_env"), _ToyEnv(64), Net())
+    _, per_env = jax.jit(fns.update_chunk)(fns.init(jax.random.PRNGKey(0)))
+    assert float(per_env["train/reward_mean"]) > float(first["train/reward_mean"]) + 0.1
+    assert abs(float(per_env["train/reward_mean"]) - float(metrics["train/reward_mean"])) < 0.05  # as good as the global split
+    with pytest.raises(ValueError, match="minibatch_split"):
+        ppo.make_train(replace(cfg, minibatch_split="by_time"), _ToyEnv(64), Net())

@@ -14,6 +14,10 @@ is a density: `tests/test_ppo.py` checks it against a numerical reference.)
 Layout, top to bottom: distribution, schedules, config, state, rollout, advantages, loss, epoch,
 update, `make_train`. Everything is a pure function of pytrees; `train(rng)` is the whole run and
 `vmap`s over seeds, and `update_chunk` runs K updates for the host loop in `mjxlab.run.loop`.
+
+Several devices: the functions are the same; the host loop places the state on a device mesh and
+the rollout batch and minibatches carry "env"-axis sharding hints (`mjxlab.parallel`), identities
+outside a mesh. With `minibatch_split="per_env"` no sample leaves the device that simulated it.
 """
 
 from __future__ import annotations
@@ -28,7 +32,11 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from mjxlab.config import ConfigError
+from mjxlab.parallel import shard_env_axis
+
 LOG_2 = math.log(2.0)
+MINIBATCH_SPLITS = ("global", "per_env")
 
 # ----------------------------------------------------------------------------- distribution
 
@@ -68,6 +76,10 @@ class PPOConfig:
     num_envs: int = 4096
     unroll_length: int = 32  # steps per env per update; batch = num_envs * unroll_length
     num_minibatches: int = 8
+    # "global": each epoch's minibatches are a random permutation of the whole batch (the seed's).
+    # "per_env": each minibatch holds every env at a random 1/num_minibatches of its steps, so when
+    # the env batch is sharded over devices no sample leaves its device (docs/multi_gpu.md).
+    minibatch_split: str = "global"
     total_env_steps: int = 50_000_000
     updates_per_chunk: int = 10  # K updates per jitted call of the host loop
 
@@ -190,6 +202,28 @@ def generalized_advantages(reward, value, done, last_value, gamma: float, lam: f
     return adv, adv + value
 
 
+# ----------------------------------------------------------------------------- minibatches
+
+
+def split_minibatches(data: Any, rng: jax.Array, how: str, num_minibatches: int) -> Any:
+    """[T, num_envs, ...] leaves -> [num_minibatches, T * num_envs / num_minibatches, ...], each
+    sample in exactly one minibatch; `how` is `PPOConfig.minibatch_split`."""
+    steps, num_envs = jax.tree.leaves(data)[0].shape[:2]
+    batch_size, m = steps * num_envs, num_minibatches
+    if how == "global":
+        perm = jax.random.permutation(rng, batch_size)
+        split = lambda x: x.reshape((batch_size,) + x.shape[2:])[perm].reshape((m, batch_size // m) + x.shape[2:])  # noqa: E731
+    else:
+        order = jnp.argsort(jax.random.uniform(rng, (num_envs, steps)), axis=1)  # a permutation of its steps per env
+
+        def split(x):
+            by_env = jnp.swapaxes(x, 0, 1)  # env-major: merging env and step below keeps each env's samples in one block
+            picked = jnp.take_along_axis(by_env, order.reshape(order.shape + (1,) * (x.ndim - 2)), axis=1)
+            picked = picked.reshape((num_envs, m, steps // m) + x.shape[2:])
+            return jnp.swapaxes(picked, 0, 1).reshape((m, num_envs * (steps // m)) + x.shape[2:])
+    return jax.tree.map(lambda x: shard_env_axis(split(x), 1), data)
+
+
 # ----------------------------------------------------------------------------- make_train
 
 
@@ -204,6 +238,7 @@ class PPO(NamedTuple):
     num_updates: int
     steps_per_update: int  # env steps per update (per seed)
     updates_per_chunk: int
+    num_envs: int
 
 
 def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
@@ -216,10 +251,15 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
     total_updates = num_updates(cfg)
     batch_size = cfg.num_envs * cfg.unroll_length
     if batch_size % cfg.num_minibatches:
-        raise ValueError(
+        raise ConfigError(
             f"ppo.num_envs * ppo.unroll_length = {batch_size} is not divisible by ppo.num_minibatches = {cfg.num_minibatches}"
         )
-    minibatch_size = batch_size // cfg.num_minibatches
+    if cfg.minibatch_split not in MINIBATCH_SPLITS:
+        raise ConfigError(f"ppo.minibatch_split = {cfg.minibatch_split!r}; valid: {', '.join(MINIBATCH_SPLITS)}")
+    if cfg.minibatch_split == "per_env" and cfg.unroll_length % cfg.num_minibatches:
+        raise ConfigError(
+            f"ppo.minibatch_split = 'per_env' needs ppo.unroll_length = {cfg.unroll_length} divisible by ppo.num_minibatches = {cfg.num_minibatches}"
+        )
     gradient_steps = total_updates * cfg.num_epochs * cfg.num_minibatches
     lr = optax.linear_schedule(cfg.learning_rate, 0.0, gradient_steps) if cfg.anneal_learning_rate else cfg.learning_rate
     optimizer = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
@@ -277,6 +317,7 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
             return (next_state, rng), transition
 
         (env_state, rng), traj = jax.lax.scan(step, (state.env_state, state.rng), None, cfg.unroll_length)
+        traj = jax.tree.map(lambda x: shard_env_axis(x, 1), traj)  # [T, num_envs, ...]
         _, _, _, last_value = act(state.params, state.obs_stats, env_state.obs, None, limit)
         return state.replace(env_state=env_state, rng=rng), traj, last_value
 
@@ -302,8 +343,7 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
 
     # --- one epoch: shuffle, then one gradient step per minibatch
     def epoch(params, opt_state, obs_stats, data, rng):
-        perm = jax.random.permutation(rng, batch_size)
-        shuffled = jax.tree.map(lambda x: x[perm].reshape((cfg.num_minibatches, minibatch_size) + x.shape[1:]), data)
+        shuffled = split_minibatches(data, rng, cfg.minibatch_split, cfg.num_minibatches)
 
         def minibatch_step(carry, batch):
             params, opt_state = carry
@@ -333,8 +373,7 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
         if cfg.normalize_advantages:
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         obs_stats = state.obs_stats.update(traj.obs) if cfg.normalize_observations else state.obs_stats
-        flat = lambda x: x.reshape((batch_size,) + x.shape[2:])  # noqa: E731
-        data = jax.tree.map(flat, (traj.obs, traj.u, traj.limit, traj.log_prob, traj.value, adv, ret))
+        data = (traj.obs, traj.u, traj.limit, traj.log_prob, traj.value, adv, ret)  # [T, num_envs, ...]
         if cfg.inject_nan_at_update >= 0:
             poison = jnp.where(state.update == cfg.inject_nan_at_update, jnp.nan, 1.0)
             data = data[:5] + (data[5] * poison, data[6])
@@ -408,4 +447,4 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
         state = init(rng)
         return jax.lax.scan(lambda s, _: update(s), state, None, total_updates)
 
-    return PPO(init, update, update_chunk, train, act, total_updates, batch_size, cfg.updates_per_chunk)
+    return PPO(init, update, update_chunk, train, act, total_updates, batch_size, cfg.updates_per_chunk, cfg.num_envs)

@@ -29,12 +29,13 @@ class RunDir:
     path: Path
 
     @classmethod
-    def create(cls, root: str | Path, name: str, cfg: Any) -> "RunDir":
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        path = Path(root) / f"{name}-{stamp}"
+    def create(cls, root: str | Path, name: str, cfg: Any, stamp: bool = True) -> "RunDir":
+        """`root/name-<timestamp>` (`root/name` with stamp=False, e.g. inside a sweep's folder)."""
+        stem = f"{name}-{time.strftime('%Y%m%d-%H%M%S')}" if stamp else name
+        path = Path(root) / stem
         suffix = 1
         while path.exists():
-            path = Path(root) / f"{name}-{stamp}-{suffix}"
+            path = Path(root) / f"{stem}-{suffix}"
             suffix += 1
         for sub in ("checkpoints", "eval", "export", "plots", "tb"):
             (path / sub).mkdir(parents=True, exist_ok=True)
@@ -109,15 +110,22 @@ def _plain(value: Any) -> Any:
 
 
 class MetricsLogger:
-    """Appends metrics to metrics.jsonl (flushed per row) and TensorBoard."""
+    """Appends metrics to metrics.jsonl (flushed per row) and TensorBoard.
 
-    def __init__(self, run: RunDir):
+    `enabled=False` (every process but the first of a multi-host run) writes nothing.
+    """
+
+    def __init__(self, run: RunDir, enabled: bool = True):
         from tensorboardX import SummaryWriter
 
-        self._file = open(run.metrics_file, "a", buffering=1)
-        self._tb = SummaryWriter(str(run.path / "tb"), flush_secs=10)
+        self.enabled = enabled
+        if enabled:
+            self._file = open(run.metrics_file, "a", buffering=1)
+            self._tb = SummaryWriter(str(run.path / "tb"), flush_secs=10)
 
     def log(self, step: int, metrics: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
         row = {"env_steps": int(step), **{k: _plain(v) for k, v in metrics.items()}}
         self._file.write(json.dumps(row) + "\n")
         for key, value in row.items():
@@ -125,5 +133,6 @@ class MetricsLogger:
                 self._tb.add_scalar(key, value, global_step=int(step))
 
     def close(self) -> None:
-        self._file.close()
-        self._tb.close()
+        if self.enabled:
+            self._file.close()
+            self._tb.close()

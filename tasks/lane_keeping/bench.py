@@ -79,21 +79,23 @@ def ppo_throughput(cfg, chunks: int = 3) -> dict:
     from . import job
 
     env, ppo = job.build_ppo(cfg)
-    init = jax.jit(jax.vmap(ppo.init))
-    chunk = jax.jit(jax.vmap(ppo.update_chunk))
-    t = time.time()
-    state = init(loop_lib.seed_keys(0, cfg.loop.num_seeds))
-    state, m = chunk(state)
-    jax.block_until_ready(m)
-    compile_s = time.time() - t
-    t = time.time()
-    for _ in range(chunks):
-        state, m = chunk(state)
-    jax.block_until_ready(m)
-    dt = time.time() - t
+    programs = loop_lib.build_programs(ppo, cfg.loop.num_seeds, cfg.loop.devices)  # the training loop's own (sharded) programs
+    with jax.set_mesh(programs.mesh):
+        t = time.time()
+        state = programs.init(loop_lib.seed_keys(0, cfg.loop.num_seeds))
+        state, m = programs.chunk(state)
+        jax.block_until_ready(m)
+        compile_s = time.time() - t
+        t = time.time()
+        for _ in range(chunks):
+            state, m = programs.chunk(state)
+        jax.block_until_ready(m)
+        dt = time.time() - t
     steps = chunks * ppo.updates_per_chunk * ppo.steps_per_update * cfg.loop.num_seeds
     return {"compile_s": compile_s, "seconds": dt, "env_steps": steps, "env_steps_per_s": steps / dt,
-            "num_envs": cfg.ppo.num_envs, "num_seeds": cfg.loop.num_seeds, "epochs_mean": float(jnp.mean(m["ppo/epochs"]))}
+            "num_envs": cfg.ppo.num_envs, "num_seeds": cfg.loop.num_seeds, "epochs_mean": float(jnp.mean(m["ppo/epochs"])),
+            "devices": int(programs.mesh.devices.size), "mesh": {k: int(v) for k, v in programs.mesh.shape.items()},
+            "minibatch_split": cfg.ppo.minibatch_split}
 
 
 def side_by_side(cfg) -> dict:
@@ -157,7 +159,8 @@ def main(argv: list[str]) -> int:
         path = next((i for i in args.items if "=" not in i), "configs/lane_keeping.yaml")
         cfg = config_lib.load_config(path, [i for i in args.items if "=" in i])
         result = ppo_throughput(cfg, args.chunks)
-        print(f"PPO: {result['env_steps_per_s']:,.0f} env-steps/s ({result['num_seeds']} seed(s), compile {result['compile_s']:.0f} s)")
+        print(f"PPO: {result['env_steps_per_s']:,.0f} env-steps/s ({result['num_seeds']} seed(s), {result['devices']} device(s), "
+              f"mesh {result['mesh']}, compile {result['compile_s']:.0f} s)")
         record = {**record_header(argv), "benchmark": "lane_ppo", "config": config_lib.to_dict(cfg), "results": result}
     elif name == "lane_brax":
         from mjxlab import config as config_lib

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxlab import config as config_lib
+from mjxlab import parallel
 from mjxlab.envs import wrap_for_training
 from mjxlab.nets.actor_critic import ActorCritic, NetworkConfig
 from mjxlab.rl import ppo as ppo_lib
@@ -69,15 +70,24 @@ def train(cfg: Config, run: RunDir, resume: bool = False) -> dict:
     seeds = cfg.loop.num_seeds
 
     def periodic_eval(state, chunk_index):
-        episodes = jax.device_get(periodic(policy_params(state), jax.random.split(jax.random.PRNGKey(chunk_index), seeds)))
+        params = parallel.host_readable(policy_params(state))
+        episodes = jax.device_get(periodic(params, jax.random.split(jax.random.PRNGKey(chunk_index), seeds)))
         per_seed = [eval_lib.summarize({k: v[i] for k, v in episodes.items()}, eval_env) for i in range(seeds)]
+        progress = [s["progress_median"] for s in per_seed]
+        laps = [s["lap_completion_rate"] for s in per_seed]
         return {
-            "eval/progress_median": float(np.median([s["progress_median"] for s in per_seed])),
-            "eval/lap_completion_rate": float(np.mean([s["lap_completion_rate"] for s in per_seed])),
+            "eval/progress_median": float(np.median(progress)),
+            "eval/lap_completion_rate": float(np.mean(laps)),
+            # per seed, for `mjxlab sweep --summarise` (medians and IQR across seeds)
+            "eval/progress_median_per_seed": [float(x) for x in progress],
+            "eval/lap_completion_rate_per_seed": [float(x) for x in laps],
         }
 
     meta = {"config_hash": config_lib.config_hash(cfg)}
     state, summary = loop_lib.train_ppo(ppo, cfg.loop, run, periodic_eval, resume=resume, meta=meta)
+    state = state.replace(params=parallel.host_readable(state.params), obs_stats=parallel.host_readable(state.obs_stats))
+    if not parallel.is_primary():
+        return summary  # several hosts: the first writes the plots, the evaluation and the export
     plots.learning_curves(run)
     summary["final_eval"] = evaluate(run, state=state, cfg=cfg)
     if cfg.export.on_finish:
