@@ -5,9 +5,13 @@ against the lane-v1 contract (names, dtypes, shapes, dynamic batch; the very `ch
 the robot runs), the requested opset, whether the installed onnxruntime can run that opset,
 and `onnx.checker`. After the file is written, `mjxlab.export.lane` loads it with
 `mjxlab_deploy.policy.LanePolicy`, exactly as the robot will (session, probe run, metadata).
+Also what every exported model carries whatever its contract: metadata props and the commit.
 """
 
 from __future__ import annotations
+
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -71,3 +75,19 @@ def check_model(model: onnx.ModelProto, opset: int, contract: Contract = LANE_CO
         onnx.checker.check_model(model, full_check=True)
     except (onnx.checker.ValidationError, onnx.shape_inference.InferenceError) as err:
         raise ContractError(f"exported model fails onnx.checker: {str(err).splitlines()[0]}") from None
+
+
+def source_commit() -> str:
+    """HEAD of the repository the exporter runs from, `-dirty` if its tree has changes."""
+    git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, check=False, cwd=Path(__file__).parent).stdout.strip()  # noqa: E731
+    head = git("rev-parse", "HEAD")
+    return (head + ("-dirty" if git("status", "--porcelain") else "")) if head else "unknown"
+
+
+def add_metadata(model: onnx.ModelProto, meta: dict[str, str]) -> onnx.ModelProto:
+    """Replace the model's metadata props with `meta` (string keys and values)."""
+    del model.metadata_props[:]
+    for key, value in meta.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, value
+    return model

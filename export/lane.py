@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -34,7 +33,7 @@ from mjxlab_deploy.lanesim import LaneSim
 from mjxlab_deploy.lanesim.world import CONTROL_PERIOD_MS
 from mjxlab_deploy.policy import PREPROCESSING_GRAY_U8, ContractError, LanePolicy, gray_to_obs, steering_command
 
-from .contract import check_model
+from .contract import add_metadata, check_model, source_commit
 
 HEIGHT, WIDTH = 120, 160
 
@@ -60,13 +59,6 @@ def policy_function(cfg, params, obs_stats):
     return fn
 
 
-def _commit() -> str:
-    """HEAD of the repository the exporter runs from, `-dirty` if its tree has changes."""
-    git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, check=False, cwd=Path(__file__).parent).stdout.strip()  # noqa: E731
-    head = git("rev-parse", "HEAD")
-    return (head + ("-dirty" if git("status", "--porcelain") else "")) if head else "unknown"
-
-
 def metadata(cfg, obs_stats) -> dict[str, str]:
     norm = {"mean": float(obs_stats.mean), "std": float(obs_stats.std)} if cfg.ppo.normalize_observations else None
     return {
@@ -79,7 +71,7 @@ def metadata(cfg, obs_stats) -> dict[str, str]:
         "obs_normalization_in_graph": json.dumps(norm),  # ... because this is folded into the graph
         "internal_resolution": f"{cfg.env.camera.height}x{cfg.env.camera.width}",
         "config_hash": config_lib.config_hash(cfg),
-        "commit": _commit(),
+        "commit": source_commit(),
         "producer": "mjxlab.export.lane",
     }
 
@@ -89,14 +81,6 @@ def convert(fn, opset: int) -> onnx.ModelProto:
 
     return to_onnx(fn, inputs=[("N", 1, HEIGHT, WIDTH)], opset=opset, model_name="mjxlab_lane_policy",
                    input_names=["obs"], output_names=["mu_u", "std_u", "value"])
-
-
-def add_metadata(model: onnx.ModelProto, meta: dict[str, str]) -> onnx.ModelProto:
-    del model.metadata_props[:]
-    for key, value in meta.items():
-        entry = model.metadata_props.add()
-        entry.key, entry.value = key, value
-    return model
 
 
 # ----------------------------------------------------------------------------- recordings

@@ -77,6 +77,16 @@ def _conv(features: int, k: int, stride: int, pad: int, name: str) -> nn.Conv:
                    kernel_init=nn.initializers.variance_scaling(2.0, "fan_out", "normal"), name=name)
 
 
+def max_pool_3x3_stride2(x: jax.Array) -> jax.Array:
+    """torchvision's stem pool (3x3, stride 2, pad 1) over NHWC, the same numbers as
+    `nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1)))`: max pooling pads with -inf, so
+    padding explicitly with -inf and pooling VALID is the identical computation. Written this way
+    for ONNX export: jax2onnx's `nn.max_pool` takes only "SAME"/"VALID" ("SAME" pads (0, 1), not
+    (1, 1)), and its `lax.reduce_window` lowering pools all four axes, which onnxruntime refuses."""
+    x = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+    return nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="VALID")
+
+
 class BasicBlock(nn.Module):
     features: int
     stride: int = 1
@@ -100,7 +110,7 @@ class ResNet18(nn.Module):
     @nn.compact
     def __call__(self, x):
         x = nn.relu(FrozenBatchNorm(name="bn1")(_conv(self.width, 7, 2, 3, "conv1")(x)))
-        x = nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1)))
+        x = max_pool_3x3_stride2(x)
         for layer in range(4):
             for block in range(2):
                 stride = 2 if layer > 0 and block == 0 else 1

@@ -225,14 +225,17 @@ def train(cfg: Config, run: RunDir, resume: bool = False) -> dict:
     return {"step": int(learner.step), "params": n_params, "train_seconds": time.time() - t_train, **demo_info, **metrics}
 
 
-def load_policy(run: RunDir) -> tuple[Config, ACT, dict, Normalizer]:
-    """The trained model of a run: (config, module, variables, normaliser)."""
+def load_policy(run: RunDir, checkpoint: int | None = None) -> tuple[Config, ACT, dict, Normalizer]:
+    """The trained model of a run at its latest (or the given) checkpoint step:
+    (config, module, variables, normaliser)."""
     cfg = run.load_config()
     model = ACT(cfg.model)
     tx = make_optimizer(cfg.train)
-    template = init_learner(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, pretrained_backbone="")), model, tx)
+    # shapes only: the restore overwrites every value, so tracing the init is enough (no compile)
+    no_download = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, pretrained_backbone=""))
+    template = jax.eval_shape(lambda: init_learner(no_download, model, tx))
     ckpt = Checkpointer(run.checkpoints)
-    learner, _ = ckpt.restore(template)
+    learner, _ = ckpt.restore(template, step=checkpoint)
     ckpt.close()
     n = json.loads((run.path / "normalizer.json").read_text())
     norm = Normalizer(**{k: jnp.asarray(v, jnp.float32) for k, v in n.items()})

@@ -138,3 +138,14 @@ def test_act_trains_and_its_loss_falls(demos, tiny_act_cfg):
     h, w = act.token_grid(tiny_act_cfg)
     assert attn[0].shape == (2, 4, 10, h * w + 2)  # [B, heads, queries, visual + state + z]
     np.testing.assert_allclose(np.asarray(attn[0]).sum(-1), 1.0, atol=1e-5)
+
+
+def test_stem_pool_is_the_padded_max_pool_exactly():
+    """The ONNX-friendly stem pool (explicit -inf pad, VALID) equals `nn.max_pool` with padding 1,
+    bit for bit, on odd and even sizes and negative inputs (where a zero pad would differ)."""
+    import flax.linen as nn
+
+    for shape in [(2, 24, 32, 3), (1, 25, 33, 2)]:
+        x = jax.random.normal(jax.random.PRNGKey(0), shape) - 3.0
+        want = nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1)))
+        assert bool(jnp.array_equal(act.max_pool_3x3_stride2(x), want))

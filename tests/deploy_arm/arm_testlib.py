@@ -195,3 +195,10 @@ class ScriptedServer:
         for t in self._threads:
             t.join(1.0)
         self.sock.close()
+
+
+def echo_arm_factory(height: int, width: int, start_deg: list[float] | None = None):
+    """A ``--sim-factory`` with keyword arguments, for the ``--sim-option`` plumbing tests."""
+    from mjxlab_deploy.arm.hal import EchoArmHAL
+
+    return EchoArmHAL(image_size=(height, width), start_deg=start_deg or [90.0] * 5)

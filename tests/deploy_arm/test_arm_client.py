@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from arm_testlib import ScriptedServer, connect, round_trip
 
 import mjxlab_deploy
@@ -208,3 +209,36 @@ def test_server_cli_refuses_a_bad_model_by_name(tmp_path):
 
     bad = make_tiny_act(tmp_path / "bad.onnx", props=tiny_act_props(control_hz=None))
     assert server_main([str(bad), "--port", "0"]) == 2
+
+
+def _arm_from(argv: list[str]):
+    from mjxlab_deploy.arm.client import build_parser, make_arm
+
+    return make_arm(build_parser().parse_args(argv), np.array([[0.0, 180.0]] * 5), HOME_DEG)
+
+
+def test_sim_factory_gets_its_sim_options_as_json_or_text():
+    """What `--sim-factory mjxlab.tasks.arm.sim_hal:make --sim-option height=48` relies on."""
+    from mjxlab_deploy.arm.client import parse_sim_options
+
+    arm = _arm_from(["--sim-factory", "arm_testlib:echo_arm_factory", "--sim-option", "height=20",
+                     "--sim-option", "width=30", "--sim-option", "start_deg=[80, 81, 82, 83, 84]"])
+    assert (arm.height, arm.width) == (20, 30) and arm.joint_state().tolist() == [80, 81, 82, 83, 84]
+    assert parse_sim_options(["a=1.5", "b=true", "c=/tmp/x.npz", "d="]) == {"a": 1.5, "b": True, "c": "/tmp/x.npz", "d": ""}
+
+
+def test_bad_sim_factory_or_option_is_named(caplog):
+    cases = {
+        "MODULE:CALLABLE": ["--sim-factory", "arm_testlib"],
+        "cannot import 'no_such_module_xyz'": ["--sim-factory", "no_such_module_xyz:make"],
+        "no callable 'nothing_here'": ["--sim-factory", "arm_testlib:nothing_here"],
+        "KEY=VALUE": ["--sim-factory", "arm_testlib:echo_arm_factory", "--sim-option", "height"],
+        "needs --sim-factory": ["--sim-option", "height=3"],
+    }
+    for message, argv in cases.items():
+        with pytest.raises(ValueError, match=message):
+            _arm_from(argv)
+    # the CLI turns them (and a factory refusing its options) into a usage error that names them
+    assert main(["--sim-factory", "arm_testlib:nothing_here", "--frames", "1"]) == 2
+    assert main(["--sim-factory", "arm_testlib:echo_arm_factory", "--sim-option", "depth=3", "--frames", "1"]) == 2
+    assert "no callable 'nothing_here'" in caplog.text and "unexpected keyword argument 'depth'" in caplog.text

@@ -24,7 +24,7 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Protocol, Sequence
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -295,7 +295,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--limits", help="servo limits, JSON [[lo,hi]]*5 in deg (default 0..180)")
     p.add_argument("--home", help="home pose, JSON 5 deg (default 90s)")
     p.add_argument("--gripper", choices=("latest", "hysteresis"), default="latest", help="--local gripper rule")
-    p.add_argument("--sim-factory", metavar="MODULE:CALLABLE", help="zero-argument callable returning a SimArmHAL")
+    p.add_argument("--sim-factory", metavar="MODULE:CALLABLE", help="callable returning a SimArmHAL, e.g. mjxlab.tasks.arm.sim_hal:make (the MJX arm)")
+    p.add_argument("--sim-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="keyword argument for --sim-factory, repeatable; VALUE is JSON if it parses, else text")
     p.add_argument("--image-size", default="480x640", help="echo arm camera HxW")
     p.add_argument("--channels", default="0,1,2,3,4", help="PCA9685 channels, base to gripper")
     p.add_argument("--i2c-address", type=lambda s: int(s, 0), default=0x40)
@@ -303,6 +305,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-realtime", action="store_true", help="do not sleep to hold the rate")
     p.add_argument("--log-level", default="INFO")
     return p
+
+
+def load_sim_factory(spec: str) -> Callable[..., SimArmHAL]:
+    """``MODULE:CALLABLE`` -> the callable, with an error that says which half is wrong."""
+    module_name, sep, name = spec.partition(":")
+    if not sep or not module_name or not name:
+        raise ValueError(f"--sim-factory must be MODULE:CALLABLE (e.g. mjxlab.tasks.arm.sim_hal:make), got {spec!r}")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as e:
+        raise ValueError(f"--sim-factory {spec}: cannot import {module_name!r} ({e}); is it installed in this environment?") from None
+    factory = getattr(module, name, None)
+    if not callable(factory):
+        raise ValueError(f"--sim-factory {spec}: {module_name} has no callable {name!r}")
+    return factory
+
+
+def parse_sim_options(items: Sequence[str]) -> dict[str, object]:
+    """``["height=48", "placement=[0.2,0.0]", "name=x"]`` -> keyword arguments; values are JSON
+    where they parse (numbers, lists, true/false), the text itself otherwise."""
+    options: dict[str, object] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.isidentifier():
+            raise ValueError(f"--sim-option must be KEY=VALUE with KEY a Python identifier, got {item!r}")
+        try:
+            options[key] = json.loads(value)
+        except ValueError:
+            options[key] = value
+    return options
 
 
 def make_arm(args: argparse.Namespace, limits: np.ndarray, home: np.ndarray) -> SimArmHAL:
@@ -313,8 +345,9 @@ def make_arm(args: argparse.Namespace, limits: np.ndarray, home: np.ndarray) -> 
         servos = PCA9685ServoHAL(channels, limits, home, address=args.i2c_address, release_on_stop=args.release_on_stop)
         return PiArm(servos, Picamera2Camera(), start_deg=home)
     if args.sim_factory:
-        module, _, name = args.sim_factory.partition(":")
-        return getattr(importlib.import_module(module), name)()
+        return load_sim_factory(args.sim_factory)(**parse_sim_options(args.sim_option))
+    if args.sim_option:
+        raise ValueError(f"--sim-option {args.sim_option[0]!r} needs --sim-factory (the echo arm takes no options; use --image-size)")
     from .hal import EchoArmHAL
 
     h, w = (int(v) for v in args.image_size.lower().split("x"))
@@ -345,7 +378,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        arm = make_arm(args, limits, home)
+        try:
+            arm = make_arm(args, limits, home)
+        except (ValueError, TypeError) as e:  # bad --sim-factory / --sim-option, named in the message
+            log.error("cannot build the --hal %s arm: %s", args.hal, e)
+            return EXIT_USAGE
         try:
             if args.teleop:
                 return _teleop(args, arm, limits, home, stop, caught)
