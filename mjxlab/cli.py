@@ -4,9 +4,11 @@
     mjxlab train --resume runs/lane_keeping_quick-20261214-120000
     mjxlab eval RUN_DIR [--track FILE] [--seeds N]
     mjxlab export RUN_DIR --out policy.onnx [--opset 17] [--quantize int8]
-    mjxlab sweep configs/lane_keeping.yaml --seeds 0-4 [key=value ...]
+    mjxlab sweep configs/lane_keeping.yaml --seeds 0-4 [key=value ...] [--launcher local|slurm|submitit-local]
+    mjxlab sweep --summarise RUN_DIRS_OR_FOLDERS ...
     mjxlab bench NAME [args]
     mjxlab experiment NAME [CONFIG] [key=value ...]
+    mjxlab query [--scene-seed S] QUESTION [ARGS ...]   (e.g. `mjxlab query --scene-seed 3 grasp_band 0`)
 """
 
 from __future__ import annotations
@@ -34,8 +36,8 @@ def _split_config_and_overrides(items: list[str]) -> tuple[str | None, list[str]
     return config, overrides
 
 
-def parse_seeds(text: str) -> list[int]:
-    """'0-4' -> [0, 1, 2, 3, 4]; '1,3,5' -> [1, 3, 5]."""
+def parse_seeds(text: str, consecutive: bool = True) -> list[int]:
+    """'0-4' -> [0, 1, 2, 3, 4]; '1,3,5' -> [1, 3, 5] (with consecutive=False: one program needs a range)."""
     seeds: list[int] = []
     try:
         for part in text.split(","):
@@ -46,14 +48,16 @@ def parse_seeds(text: str) -> list[int]:
                 seeds.append(int(part))
     except ValueError:
         raise config_lib.ConfigError(f"--seeds {text!r}: expected a range like 0-4 or a list like 1,3,5") from None
-    if seeds != list(range(seeds[0], seeds[0] + len(seeds))):
+    if consecutive and seeds != list(range(seeds[0], seeds[0] + len(seeds))):
         raise config_lib.ConfigError(f"--seeds {text!r}: seeds train vmapped in one program and must be consecutive (e.g. 0-4)")
     return seeds
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from mjxlab import parallel
     from mjxlab.run.rundir import RunDir
 
+    parallel.initialize_distributed()  # several hosts, when the environment says so (docs/multi_gpu.md)
     if args.resume:
         run = RunDir.open(args.resume)
         cfg = run.load_config()
@@ -67,7 +71,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         if args.seeds:
             seeds = parse_seeds(args.seeds)
             cfg = config_lib.build(type(cfg), config_lib.to_dict(cfg), [f"loop.seed={seeds[0]}", f"loop.num_seeds={len(seeds)}"])
-        run = RunDir.create(args.runs, args.name or Path(path).stem, cfg)
+        created = RunDir.create(args.runs, args.name or Path(path).stem, cfg) if parallel.is_primary() else None
+        run = RunDir.open(parallel.agree_on_path(created.path if created else None))
     print(f"run directory: {run.path}")
     job = registry.job(cfg.task)
     summary = job.train(cfg, run, resume=bool(args.resume))
@@ -117,8 +122,48 @@ def _checkpoint_step(path: str) -> int | None:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    args.resume = None
-    return cmd_train(args)
+    from mjxlab.run import sweep
+
+    if args.summarise:
+        if args.items or args.seeds:
+            raise config_lib.ConfigError("--summarise takes run directories or folders, not a config or --seeds")
+        table = sweep.summarise(args.summarise, out=Path(args.out) if args.out else None, metric=args.metric)
+        print(table["markdown"])
+        print("written: " + ", ".join(table["files"]))
+        return 0
+    if not args.seeds:
+        raise config_lib.ConfigError("give --seeds, e.g. `mjxlab sweep configs/lane_keeping_quick.yaml --seeds 0-4` (or --summarise RUN_DIRS)")
+    if args.launcher == "local":  # one program: seeds vmapped, spread over the devices
+        args.resume = None
+        return cmd_train(args)
+    path, overrides = _split_config_and_overrides(args.items)
+    if path is None:
+        raise config_lib.ConfigError("give a config file, e.g. `mjxlab sweep configs/lane_keeping.yaml --seeds 0-7 --launcher slurm`")
+    cfg = config_lib.load_config(path, overrides)
+    seeds = parse_seeds(args.seeds, consecutive=args.seeds_per_job > 1)
+    extra = dict(_split_key_value(item, "--slurm-param") for item in args.slurm_param)
+    options = sweep.JobOptions(timeout_min=args.time_min, gpus_per_job=args.gpus_per_job, cpus_per_job=args.cpus_per_job,
+                               partition=args.partition, max_parallel=args.max_parallel, extra=extra)
+    wait = args.wait or args.launcher == "submitit-local"  # local jobs are this process's children
+    record = sweep.launch(cfg, seeds, args.launcher, args.runs, args.name or Path(path).stem, args.seeds_per_job, options, wait=wait)
+    print(f"sweep directory: {record['sweep_dir']} ({len(record['jobs'])} jobs, {args.launcher})")
+    for job in record["jobs"]:
+        print(f"  job {job['job_id']}: seeds {job['seeds']} -> {job['run_dir']}")
+    if record.get("failed"):
+        print("failed jobs:\n  " + "\n  ".join(record["failed"]), file=sys.stderr)
+        return 1
+    print(f"summary: {record['summarise']}" if wait else f"when they finish: {record['summarise']}")
+    return 0
+
+
+def _split_key_value(item: str, flag: str) -> tuple[str, object]:
+    if "=" not in item:
+        raise config_lib.ConfigError(f"{flag} {item!r}: expected KEY=VALUE, e.g. {flag} slurm_account=myproject")
+    key, value = item.split("=", 1)
+    try:
+        return key, int(value)
+    except ValueError:
+        return key, value
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -140,6 +185,50 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     metrics = {**metrics, "wall_clock_s": time.time() - started}
     (out.path / "metrics.json").write_text(json.dumps(metrics, indent=1, default=str))
     print(json.dumps(metrics, indent=1, default=str))
+    return 0
+
+
+SWEEP_HELP = """Train several seeds of one config, or summarise finished runs.
+
+launchers:
+  local           (default) one program on this machine: seeds vmapped, spread over the devices
+                  (loop.devices), one run directory for the sweep
+  slurm           a SLURM job array through submitit: one run directory per job inside
+                  <runs>/<name>-sweep-<timestamp>/, each job `mjxlab train --resume RUN_DIR`, so a
+                  preempted or timed-out job is requeued and resumes from its last checkpoint
+  submitit-local  the same job array as processes on this machine (testing, CPU boxes); waits
+
+  mjxlab sweep configs/lane_keeping.yaml --seeds 0-31 --launcher slurm --partition gpu --gpus-per-job 1
+  mjxlab sweep --summarise runs/lane_keeping-sweep-20261214-120000 runs/other-run-dir"""
+
+
+QUERY_HELP = """Ask the ground-truth query API (tasks/field_graph/query.py) about a sampled tabletop scene.
+
+questions (objects are scene slots, -1 is the table; points are world metres):
+  scene                        list the objects (shape, material, size, pose, mass, support)
+  sdf X Y Z                    signed distance to the nearest object
+  normal X Y Z                 outward surface normal of the nearest object
+  material X Y Z [DX DY DZ]    material there (along direction D if given)
+  grasp_band I                 F_min = m g / (2 mu), F_max = F_crush
+  support_chain I              I -> ... -> table (-1), from the MJX contacts
+  contact_response A B [N]     max static friction mu N and Hertz / flat-punch deformation
+  what_if_remove I             remove I, step MJX, report which objects fall
+
+The scene is sampled from --scene-seed and settled in MJX first (tens of seconds of compilation
+on CPU); --settle-steps 0 skips MJX and uses the generator's poses and support tree."""
+
+
+def cmd_query(args: argparse.Namespace) -> int:
+    from mjxlab.tasks.field_graph import query
+    from mjxlab.tasks.tabletop import scenes
+
+    cfg = scenes.SceneConfig(max_objects=args.max_objects, min_objects=min(args.min_objects, args.max_objects),
+                             stack_prob=args.stack_prob, settle_steps=args.settle_steps)
+    try:
+        answer = query.answer_cli(args.question, [float(a) for a in args.args], args.scene_seed, cfg)
+    except ValueError as err:
+        raise config_lib.ConfigError(str(err)) from None
+    print(json.dumps(answer, indent=1))
     return 0
 
 
@@ -169,11 +258,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quantize", choices=["int8"], default=None)
     p.set_defaults(func=cmd_export)
 
-    p = sub.add_parser("sweep", help="train several seeds together in one vmapped program")
+    p = sub.add_parser("sweep", help="train seeds in one vmapped program, or as a job array; summarise runs",
+                       description=SWEEP_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("items", nargs="*", help="CONFIG.yaml then key=value overrides")
-    p.add_argument("--seeds", required=True, help="consecutive seeds, e.g. 0-4")
+    p.add_argument("--seeds", help="seeds, e.g. 0-4 (consecutive for --launcher local), or 1,5,9 for a job array")
     p.add_argument("--runs", default="runs")
     p.add_argument("--name")
+    p.add_argument("--launcher", choices=["local", "slurm", "submitit-local"], default="local")
+    p.add_argument("--seeds-per-job", type=int, default=1, help="job launchers: consecutive seeds vmapped in each job")
+    p.add_argument("--partition", help="SLURM partition")
+    p.add_argument("--gpus-per-job", type=int, default=1, help="SLURM: GPUs per job (the job's loop.devices=0 uses them all)")
+    p.add_argument("--cpus-per-job", type=int, default=8)
+    p.add_argument("--time-min", type=int, default=240, help="job time limit; a job that reaches it is requeued and resumes")
+    p.add_argument("--max-parallel", type=int, default=256, help="jobs of the array running at once")
+    p.add_argument("--slurm-param", action="append", default=[], metavar="KEY=VALUE",
+                   help="more submitit parameters, e.g. slurm_account=x, slurm_qos=y, slurm_constraint=h100")
+    p.add_argument("--wait", action="store_true", help="slurm: wait for every job to finish")
+    p.add_argument("--summarise", "--summarize", nargs="+", metavar="RUN", help="run directories, folders of them or globs: one table + plot")
+    p.add_argument("--out", help="--summarise: where summary.{md,csv,json,png} go (default: the runs' common folder)")
+    p.add_argument("--metric", default="eval/progress_median", help="--summarise: the curve plotted and tabled")
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("bench", help="run a named benchmark")
@@ -186,6 +289,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("items", nargs="*", help="[CONFIG.yaml] then key=value overrides")
     p.add_argument("--results", default="results")
     p.set_defaults(func=cmd_experiment)
+
+    p = sub.add_parser("query", help="ask physical questions about a tabletop scene (JSON answers)",
+                       description=QUERY_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("question", choices=["scene", "sdf", "normal", "material", "grasp_band", "support_chain",
+                                         "contact_response", "what_if_remove"])
+    p.add_argument("args", nargs="*", help="the question's numbers (see above)")
+    p.add_argument("--scene-seed", type=int, default=0)
+    p.add_argument("--max-objects", type=int, default=4)
+    p.add_argument("--min-objects", type=int, default=2)
+    p.add_argument("--stack-prob", type=float, default=0.7)
+    p.add_argument("--settle-steps", type=int, default=60, help="MJX steps of 4 ms before answering (0: no MJX)")
+    p.set_defaults(func=cmd_query)
     return ap
 
 

@@ -13,10 +13,12 @@ from types import ModuleType
 JOBS: dict[str, str] = {
     "lane_keeping": "mjxlab.tasks.lane_keeping.job",
     "act_arm": "mjxlab.tasks.arm.job",
+    "field_graph": "mjxlab.tasks.field_graph.job",
 }
 
 EXPORTERS: dict[str, str] = {
     "lane_keeping": "mjxlab.export.lane",
+    "act_arm": "mjxlab.export.act",
 }
 
 EXPERIMENTS: dict[str, str] = {
@@ -24,6 +26,7 @@ EXPERIMENTS: dict[str, str] = {
     "material_grid": "mjxlab.tasks.tabletop.experiments.material_grid",
     "grasp": "mjxlab.tasks.tabletop.experiments.grasp",
     "push_benchmark": "mjxlab.tasks.tabletop.experiments.push_benchmark",
+    "neural_field": "mjxlab.tasks.field_graph.experiments.neural_field",
 }
 
 BENCHMARKS: dict[str, str] = {

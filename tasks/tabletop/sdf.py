@@ -35,10 +35,17 @@ def yaw_quat(yaw: jax.Array) -> jax.Array:
     return jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])
 
 
+def _outside_or_inside(q: jax.Array) -> jax.Array:
+    """|max(q, 0)| outside, max(q) inside. The norm sees a safe vector inside (double `where`),
+    so its gradient is finite everywhere and autodiff normals work inside the shape too."""
+    is_outside = jnp.any(q > 0)
+    safe = jnp.where(is_outside, jnp.maximum(q, 0.0), jnp.ones_like(q))
+    return jnp.where(is_outside, jnp.linalg.norm(safe), jnp.max(q))
+
+
 def sdf_box(size: jax.Array, p: jax.Array) -> jax.Array:
     q = jnp.abs(p) - size
-    outside = jnp.linalg.norm(jnp.maximum(q, 0.0) + 1e-12 * (q > 0))
-    return jnp.where(jnp.any(q > 0), outside, jnp.max(q))
+    return _outside_or_inside(q)
 
 
 def sdf_sphere(size: jax.Array, p: jax.Array) -> jax.Array:
@@ -46,9 +53,10 @@ def sdf_sphere(size: jax.Array, p: jax.Array) -> jax.Array:
 
 
 def sdf_cylinder(size: jax.Array, p: jax.Array) -> jax.Array:
-    d = jnp.stack([jnp.linalg.norm(p[:2]) - size[0], jnp.abs(p[2]) - size[1]])
-    outside = jnp.linalg.norm(jnp.maximum(d, 0.0) + 1e-12 * (d > 0))
-    return jnp.where(jnp.any(d > 0), outside, jnp.max(d))
+    r2 = p[0] ** 2 + p[1] ** 2
+    radius = jnp.where(r2 > 0, jnp.sqrt(jnp.where(r2 > 0, r2, 1.0)), 0.0)  # finite gradient on the axis
+    d = jnp.stack([radius - size[0], jnp.abs(p[2]) - size[1]])
+    return _outside_or_inside(d)
 
 
 def sdf_local(shape: jax.Array, size: jax.Array, p: jax.Array) -> jax.Array:

@@ -30,6 +30,12 @@ def test_world_frame_and_normals():
     x = jnp.array([0.3, -0.4, 1.2])
     n = sdf.normal_world(sdf.SPHERE, jnp.array([0.2, 0, 0]), jnp.zeros(3), jnp.array([1.0, 0, 0, 0]), x)
     np.testing.assert_allclose(n, x / jnp.linalg.norm(x), atol=1e-6)  # a sphere's normal is radial
+    # inside a box or cylinder the normal is finite and points out through the nearest face
+    ident = jnp.array([1.0, 0, 0, 0])
+    for shape, size, x, face in [(sdf.BOX, box, jnp.array([1.25, 0.0, 0.0]), [1, 0, 0]),
+                                 (sdf.CYLINDER, jnp.array([0.05, 0.2, 0]), jnp.array([0.0, 0.0, -0.18]), [0, 0, -1])]:
+        n = sdf.normal_world(shape, size, jnp.zeros(3), ident, x)
+        np.testing.assert_allclose(n, face, atol=1e-6)
 
 
 def _scene():
