@@ -7,6 +7,7 @@ writes. Outputs go to a temporary folder through `LANE_KEEPING_NOTEBOOK_OUT`. Th
 short quick-preset training, so this test takes a few minutes.
 """
 
+import json
 import os
 import sys
 from pathlib import Path
@@ -56,3 +57,34 @@ def test_notebook_runs_and_shows_its_figures(tmp_path, monkeypatch):
         rows = (tmp_path / f"boxes_{lane}.csv").read_text().splitlines()
         assert rows[0] == "box_id,x1,y1,x2,y2,x3,y3,x4,y4,is_intersection"
         assert rows[-1].endswith(",1") and len(rows) > 20  # boxes, then the intersection
+
+
+FIELD_GRAPH_NOTEBOOK = NOTEBOOK.parent / "field_graph.ipynb"
+FIELD_GRAPH_FIGURES = 5  # losses, the three views, slots + predicted graph, ground-truth graph, field slice
+
+
+def test_field_graph_notebook_is_stored_without_outputs():
+    nb = nbformat.read(FIELD_GRAPH_NOTEBOOK, as_version=4)
+    nbformat.validate(nb)
+    assert all(not c.outputs and c.execution_count is None for c in nb.cells if c.cell_type == "code")
+
+
+def test_field_graph_notebook_runs_and_answers_its_queries(tmp_path, monkeypatch):
+    monkeypatch.setenv("FIELD_GRAPH_NOTEBOOK_OUT", str(tmp_path))
+    monkeypatch.setenv("PATH", os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", ""))
+    monkeypatch.delenv("MPLBACKEND", raising=False)
+    nb = nbformat.read(FIELD_GRAPH_NOTEBOOK, as_version=4)
+    NotebookClient(nb, timeout=900, kernel_name="python3", resources={"metadata": {"path": str(FIELD_GRAPH_NOTEBOOK.parent)}}).execute()
+
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    pngs = [o for o in outputs if "image/png" in o.get("data", {})]
+    assert len(pngs) >= FIELD_GRAPH_FIGURES and all(len(o["data"]["image/png"]) > 5_000 for o in pngs)
+    text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
+    assert '"query": "grasp_band"' in text and '"query": "support_chain"' in text
+    # the notebook's own check of the grasp band against m g / (2 mu), to the printed digit
+    line = next(line for line in text.splitlines() if line.startswith("m g / (2 mu) = "))
+    by_hand, queried = (float(part.split()[-2]) for part in line.split(";"))
+    assert by_hand == queried
+    run = next((tmp_path / "runs").iterdir())
+    assert json.loads((run / "phases.json").read_text())  # every phase recorded as done
