@@ -26,6 +26,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from mjxlab.run import provenance
+
+REPO = Path(__file__).resolve().parents[1]
+
 
 def device_count(cpu_devices: int) -> int:
     if cpu_devices:
@@ -75,8 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     if not counts or counts[0] != 1:
         raise SystemExit(f"need device count 1 first (the baseline) and at most {available} devices; got --counts {args.counts}")
     record: dict = {"benchmark": "multi_gpu_scaling", "config": args.config, "envs_per_device": args.envs_per_device,
-                    "devices_available": available, "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                    "command": " ".join(["python", "benchmarks/multi_gpu_scaling.py", *(argv or sys.argv[1:])]), "points": []}
+                    "devices_available": available, "date": provenance.local_date(),
+                    "command": provenance.script_command([__file__, *(argv or sys.argv[1:])], REPO), "points": []}
 
     def save() -> None:  # after every point: a run cut short keeps what it measured
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -10,13 +10,13 @@ Also what every exported model carries whatever its contract: metadata props and
 
 from __future__ import annotations
 
-import subprocess
 from pathlib import Path
 
 import numpy as np
 import onnx
 from onnx import helper
 
+from mjxlab.run import provenance
 from mjxlab_deploy.policy import LANE_CONTRACT, Contract, ContractError, ModelHeader, TensorInfo, check_signature, runtime_failure
 
 
@@ -78,10 +78,8 @@ def check_model(model: onnx.ModelProto, opset: int, contract: Contract = LANE_CO
 
 
 def source_commit() -> str:
-    """HEAD of the repository the exporter runs from, `-dirty` if its tree has changes."""
-    git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, check=False, cwd=Path(__file__).parent).stdout.strip()  # noqa: E731
-    head = git("rev-parse", "HEAD")
-    return (head + ("-dirty" if git("status", "--porcelain") else "")) if head else "unknown"
+    """HEAD of the repository the exporter runs from, `-dirty` if its tree has changes (MJXLAB_COMMIT if set)."""
+    return provenance.commit(Path(__file__).parent, dirty=True)
 
 
 def add_metadata(model: onnx.ModelProto, meta: dict[str, str]) -> onnx.ModelProto:

@@ -27,7 +27,6 @@ For each resolution (and each server thread count):
 from __future__ import annotations
 
 import argparse
-import datetime
 import io
 import json
 import os
@@ -39,9 +38,12 @@ from pathlib import Path
 
 import numpy as np
 
+from mjxlab.run import provenance as prov
+from mjxlab.run.provenance import loadavg
+
 REPO = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent
-RESULTS = REPO / "benchmarks" / "results"
+RESULTS = prov.results_dir(REPO / "benchmarks" / "results")
 STAGES = ("capture_ms", "encode_ms", "send_ms", "transfer_ms", "decode_ms", "inference_ms", "ensemble_ms",
           "reply_ms", "actuation_ms", "total_ms")
 REACH_DEG = np.array([100.0, 120.0, 135.0, 115.0, 125.0])  # where the rendered frames' reach goes
@@ -76,30 +78,14 @@ def replay_arm(frames: str, jpeg_quality: int = 85):
 
 
 # ----- provenance --------------------------------------------------------------------------------
-def git(*args: str) -> str:
-    return subprocess.run(["git", *args], capture_output=True, text=True, cwd=REPO, check=False).stdout.strip()
-
-
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown"
-
-
-def loadavg() -> list[float]:
-    return [round(x, 2) for x in os.getloadavg()]
-
-
 def provenance(argv: list[str]) -> dict:
     import onnxruntime as ort
 
     return {
-        "device": f"{cpu_model()}, {os.cpu_count()} logical cores (x86_64), onnxruntime {ort.__version__} CPU; "
-                  "server and client on the same cores",
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "commit": git("rev-parse", "HEAD") + ("-dirty" if git("status", "--porcelain") else ""),
-        "command": " ".join(["python", str(Path(argv[0]).resolve().relative_to(REPO)), *argv[1:]]),
+        "device": f"{prov.cpu_device()}, onnxruntime {ort.__version__} CPU; server and client on the same cores",
+        "date": prov.utc_date(),
+        "commit": prov.commit(REPO, dirty=True, fallback=""),
+        "command": prov.script_command(argv, REPO),
     }
 
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import datetime
 import json
 import math
 import os
@@ -33,8 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
+from mjxlab.run import provenance as prov
+from mjxlab.run.provenance import loadavg
+
 REPO = Path(__file__).resolve().parents[2]
-RESULTS = REPO / "benchmarks" / "results"
+RESULTS = prov.results_dir(REPO / "benchmarks" / "results")
 
 # Pi 4 assumption: sustained fp32 GFLOP/s of onnxruntime (MLAS) on ONE Cortex-A72 core at 1.5 GHz
 # for these small convolutions. Anchor: HPL on a Pi 4 with a 64-bit OS measures ~8 GFLOP/s fp64
@@ -47,27 +49,12 @@ PI4_DRAM_GB_S_ASSUMED = 4.0  # sustained read bandwidth (LPDDR4-3200, 32-bit bus
 
 
 # ----- provenance ------------------------------------------------------------------------------
-def git(*args: str) -> str:
-    return subprocess.run(["git", *args], capture_output=True, text=True, cwd=REPO, check=False).stdout.strip()
-
-
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown"
-
-
-def loadavg() -> list[float]:
-    return [round(x, 2) for x in os.getloadavg()]
-
-
 def provenance(argv: list[str]) -> dict:
     return {
-        "device": f"{cpu_model()}, {os.cpu_count()} logical cores (x86_64), onnxruntime CPU, 1 thread",
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "commit": git("rev-parse", "HEAD") + ("-dirty" if git("status", "--porcelain") else ""),
-        "command": " ".join(["python", str(Path(argv[0]).resolve().relative_to(REPO)), *argv[1:]]),
+        "device": f"{prov.cpu_device()}, onnxruntime CPU, 1 thread",
+        "date": prov.utc_date(),
+        "commit": prov.commit(REPO, dirty=True, fallback=""),
+        "command": prov.script_command(argv, REPO),
     }
 
 

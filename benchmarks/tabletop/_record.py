@@ -2,29 +2,23 @@
 
 from __future__ import annotations
 
-import datetime
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
 import jax
 
+from mjxlab.run import provenance as prov
+
 # MJXLAB_RESULTS / MJXLAB_COMMIT: for machines that get a copy of the tree without .git (the GPU box)
-RESULTS = Path(os.environ.get("MJXLAB_RESULTS", Path(__file__).resolve().parents[1] / "results"))
+RESULTS = prov.results_dir(Path(__file__).resolve().parents[1] / "results")
 
 
 def provenance() -> dict:
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent).stdout.strip()
-    except OSError:
-        commit = ""
-    dev = jax.devices()[0]
-    return {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "n_devices": jax.device_count(),
-            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-            "commit": os.environ.get("MJXLAB_COMMIT") or commit or "uncommitted",
-            "command": " ".join([sys.executable.split("/")[-1]] + sys.argv)}
+    return {"device": prov.jax_device(), "n_devices": jax.device_count(),
+            "date": prov.utc_date("auto"),
+            "commit": prov.commit(Path(__file__).parent, fallback="uncommitted"),
+            "command": prov.script_command(python=Path(sys.executable).name)}
 
 
 def save(name: str, figures: dict) -> Path:

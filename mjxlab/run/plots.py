@@ -1,8 +1,14 @@
-"""Learning curves from metrics.jsonl: progress vs env steps and vs wall-clock, and the losses."""
+"""Learning curves from metrics.jsonl: progress vs env steps and vs wall-clock, and the losses.
+
+`subplots` is the figure factory of every library plot (here, sweeps, task evaluations and
+experiments): matplotlib's object-oriented `Figure`, which renders to files without pyplot, so
+plotting never switches the backend of the session that calls it (a notebook keeps `inline`).
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -17,18 +23,24 @@ def _series(rows: list[dict], key: str, x_key: str):
     return np.asarray(pts).T if pts else (np.array([]), np.array([]))
 
 
+def subplots(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float] | None = None, **kwargs: Any):
+    """`(fig, axes)` like `plt.subplots`, on a standalone `Figure` (no pyplot, no backend switch).
+
+    Keyword arguments other than `figsize` go to `Figure.subplots` (`squeeze`, `sharey`, ...).
+    Save with `fig.savefig(path, dpi=...)`; there is nothing to close, the figure is garbage once unreferenced."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(nrows, ncols, **kwargs)
+
+
 def learning_curves(run: RunDir | Path, out: Path | None = None) -> list[Path]:
     """Write plots/learning_curves.png and plots/diagnostics.png; returns the paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     run = run if isinstance(run, RunDir) else RunDir(Path(run))
     rows = read_jsonl(run.metrics_file)
     out = out or run.plots
     out.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = subplots(1, 2, figsize=(11, 4))
     for ax, x_key, label in ((axes[0], "env_steps", "env steps"), (axes[1], "wall_clock_s", "wall-clock [s]")):
         for key in CURVES:
             x, y = _series(rows, key, x_key)
@@ -43,9 +55,8 @@ def learning_curves(run: RunDir | Path, out: Path | None = None) -> list[Path]:
     fig.tight_layout()
     curves = out / "learning_curves.png"
     fig.savefig(curves, dpi=110)
-    plt.close(fig)
 
-    fig, axes = plt.subplots(2, 3, figsize=(12, 6))
+    fig, axes = subplots(2, 3, figsize=(12, 6))
     for ax, key in zip(axes.ravel(), DIAGNOSTICS):
         x, y = _series(rows, key, "env_steps")
         ax.plot(x, y)
@@ -54,5 +65,4 @@ def learning_curves(run: RunDir | Path, out: Path | None = None) -> list[Path]:
     fig.tight_layout()
     diag = out / "diagnostics.png"
     fig.savefig(diag, dpi=110)
-    plt.close(fig)
     return [curves, diag]

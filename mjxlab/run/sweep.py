@@ -354,12 +354,9 @@ def seed_band(curves: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, 
 
 def plot_curves(seeds: list[SeedResult], aggregates: dict[str, list[np.ndarray]], labels: dict[str, str], metric: str, path: Path) -> None:
     """Median and IQR across seeds of `metric` against env steps per seed, one line per config group."""
-    import matplotlib
+    from mjxlab.run.plots import subplots
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = subplots(figsize=(7, 4.2))
     for key, label in labels.items():
         curves = [(s.env_steps, s.curve) for s in seeds if s.config_key == key and s.curve is not None and len(s.curve)]
         curves += [(a[0], a[1]) for a in aggregates.get(key, []) if a.shape[1]]  # runs that logged only the seeds' median
@@ -378,4 +375,3 @@ def plot_curves(seeds: list[SeedResult], aggregates: dict[str, list[np.ndarray]]
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)

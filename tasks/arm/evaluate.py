@@ -20,6 +20,7 @@ import numpy as np
 
 from mjxlab.bc import ensembling
 from mjxlab.bc.act import ACT, Normalizer, predict_chunk
+from mjxlab.run.plots import subplots
 
 from .arm import GRIPPER_CLOSED_DEG, GRIPPER_INDEX, GRIPPER_OPEN_DEG, HOME_DEG
 from .demos import make_env
@@ -143,30 +144,19 @@ def closed_loop(env_cfg: ArmEnvConfig, model: ACT, variables: dict, norm: Normal
 
 
 def plot_losses(rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     steps = [r["step"] for r in rows if "l1" in r]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.5))
+    fig, (a, b) = subplots(1, 2, figsize=(10, 3.5))
     a.plot(steps, [r["l1"] for r in rows if "l1" in r])
     a.set(xlabel="training step", ylabel="L1 (normalised)", title="reconstruction")
     b.semilogy(steps, [max(r["kl"], 1e-12) for r in rows if "l1" in r])
     b.set(xlabel="training step", ylabel="KL", title="KL (log scale)")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def plot_success_by_zone(result: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     rules = list(result["by_rule"])
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = subplots(figsize=(6, 3.5))
     width = 0.8 / max(len(rules), 1)
     for i, r in enumerate(rules):
         vals = [100 * result["by_rule"][r]["by_zone"][z] for z in ZONES]
@@ -176,7 +166,6 @@ def plot_success_by_zone(result: dict, path: Path) -> None:
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def attention_maps(model: ACT, variables: dict, norm: Normalizer, image: np.ndarray, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -194,16 +183,11 @@ def attention_maps(model: ACT, variables: dict, norm: Normalizer, image: np.ndar
 def plot_attention(model: ACT, variables: dict, norm: Normalizer, episode: dict, path: Path,
                    frames: tuple[int, ...] | None = None, queries: tuple[int, ...] | None = None) -> dict:
     """The seed's figure: for a few frames of one episode, where queries 0, mid and last look."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     T = int(episode["length"])
     c = model.cfg.chunk_size
     frames = frames or (0, T // 3, 2 * T // 3)
     queries = queries or (0, c // 2, c - 1)
-    fig, axes = plt.subplots(len(queries), len(frames), figsize=(3.2 * len(frames), 2.6 * len(queries)), squeeze=False)
+    fig, axes = subplots(len(queries), len(frames), figsize=(3.2 * len(frames), 2.6 * len(queries)), squeeze=False)
     z_share = []
     for j, f in enumerate(frames):
         grid, extra = attention_maps(model, variables, norm, episode["image"][f], episode["state"][f])
@@ -217,5 +201,4 @@ def plot_attention(model: ACT, variables: dict, norm: Normalizer, episode: dict,
             ax.set_title(f"frame {f}, query {q}", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
-    plt.close(fig)
     return {"z_attention_share": float(np.mean(z_share))}

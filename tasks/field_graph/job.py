@@ -852,10 +852,7 @@ def evaluate(run: RunDir, **options) -> dict:
 
 def plot_phases(run: RunDir) -> list[Path]:
     """plots/<phase>.png (training terms and held-out metrics) and plots/losses.png (all phases)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from mjxlab.run.plots import subplots
 
     rows = run.read_metrics()
     phases = list(dict.fromkeys(r["phase"] for r in rows if "phase" in r))
@@ -866,7 +863,7 @@ def plot_phases(run: RunDir) -> list[Path]:
         train_keys = sorted({k for r in mine for k in r if k.startswith(f"{phase}/") and "/eval/" not in k
                              and not k.endswith(("/step", "/steps_per_s"))})
         eval_keys = sorted({k for r in mine for k in r if k.startswith(f"{phase}/eval/")})
-        fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+        fig, axes = subplots(1, 2, figsize=(12, 4))
         for ax, keys, title in ((axes[0], train_keys, "training"), (axes[1], eval_keys, "held-out")):
             for key in keys:
                 pts = [(r["update"], r[key]) for r in mine if isinstance(r.get(key), (int, float))]
@@ -881,9 +878,8 @@ def plot_phases(run: RunDir) -> list[Path]:
         fig.tight_layout()
         path = run.plots / f"{phase}.png"
         fig.savefig(path, dpi=100)
-        plt.close(fig)
         paths.append(path)
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = subplots(figsize=(8, 4))
     for phase in phases:
         pts = [(r["update"], r[f"{phase}/loss"]) for r in rows if isinstance(r.get(f"{phase}/loss"), (int, float))]
         if pts:
@@ -896,5 +892,4 @@ def plot_phases(run: RunDir) -> list[Path]:
     fig.tight_layout()
     path = run.plots / "losses.png"
     fig.savefig(path, dpi=100)
-    plt.close(fig)
     return [*paths, path]

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 from dataclasses import replace
@@ -20,18 +18,15 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from mjxlab.run import provenance
+
 
 def record_header(argv: list[str]) -> dict:
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=False).stdout.strip() or "unknown"
-    except OSError:
-        commit = "unknown"
-    dev = jax.devices()[0]
     return {
-        "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+        "device": provenance.jax_device(),
         "device_count": jax.device_count(),
-        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "commit": os.environ.get("MJXLAB_COMMIT", commit),
+        "date": provenance.local_date(),
+        "commit": provenance.commit(),
         "command": "mjxlab bench " + " ".join(argv),
         "jax": jax.__version__,
     }

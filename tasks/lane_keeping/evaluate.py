@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxlab.rl.ppo import normalize_obs
+from mjxlab.run.plots import subplots
 from mjxlab_deploy.lanesim import rules
 from mjxlab_deploy.lanesim.world import DomainRandomization
 
@@ -161,12 +162,7 @@ def summarize(episodes: dict, env: LaneKeepingEnv) -> dict:
 
 
 def plot_failure_histogram(summary: dict, lanes: list[str], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(len(lanes), 1, figsize=(10, 2.6 * len(lanes)), squeeze=False)
+    fig, axes = subplots(len(lanes), 1, figsize=(10, 2.6 * len(lanes)), squeeze=False)
     for ax, lane in zip(axes[:, 0], lanes):
         hist = np.asarray(summary[f"{lane}/failure_histogram"], dtype=float)
         total = max(1.0, summary["episodes"] / len(lanes))
@@ -176,20 +172,14 @@ def plot_failure_histogram(summary: dict, lanes: list[str], path: Path) -> None:
     axes[-1, 0].set_xlabel("box id")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def plot_trajectories(env: LaneKeepingEnv, episodes: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     tex = env.world.camera.texture
     level = tex.levels[1]
     x0, y0 = tex.origin
     extent = (x0, x0 + level.shape[1] * tex.texel * 2, y0, y0 + level.shape[0] * tex.texel * 2)
-    fig, ax = plt.subplots(figsize=(7, 7))
+    fig, ax = subplots(figsize=(7, 7))
     ax.imshow(level, origin="lower", extent=extent, cmap="gray", vmin=0, vmax=1)
     traj = np.asarray(episodes["trajectory"])
     lap = np.asarray(episodes["lap_complete"]) > 0.5
@@ -201,7 +191,6 @@ def plot_trajectories(env: LaneKeepingEnv, episodes: dict, path: Path) -> None:
     ax.set_ylabel("y [mm]")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def write_video(env: LaneKeepingEnv, policy: PolicyFn, policy_params, steps: int, path: Path, spawn: int = 0) -> None:

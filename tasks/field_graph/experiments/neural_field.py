@@ -39,7 +39,7 @@ import optax
 
 from mjxlab.tasks.field_graph import field as field_lib
 from mjxlab.tasks.tabletop import materials, sdf as sdf_lib
-from mjxlab.tasks.tabletop.experiments.common import plt, write_json
+from mjxlab.tasks.tabletop.experiments.common import subplots, write_json
 
 SUPERVISED = ("sdf", "density", "friction")  # what this experiment trains; see field.HEAD_SUPERVISION
 
@@ -377,7 +377,7 @@ def run(cfg: Config, out_dir: Path) -> dict:
 
 def _plot_convergence(log: list[dict], path: Path) -> None:
     steps = [r["step"] for r in log]
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    fig, ax = subplots(1, 2, figsize=(11, 4))
     for k, label in (("regression", "SDF + material regression"), ("sdf", "SDF MSE (cm^2)"), ("density", "log density MSE"),
                      ("friction", "log friction MSE")):
         ax[0].semilogy(steps, [r[k] for r in log], label=label)
@@ -389,13 +389,12 @@ def _plot_convergence(log: list[dict], path: Path) -> None:
     ax[1].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def _plot_slices(cfg: Config, pred, true, path: Path) -> None:
     R = cfg.slice_resolution
     ext = [-cfg.extent * 100, cfg.extent * 100, -cfg.extent * 100, cfg.extent * 100]  # cm
-    fig, ax = plt.subplots(len(OBJECT_NAMES), 3, figsize=(11, 3.4 * len(OBJECT_NAMES)))
+    fig, ax = subplots(len(OBJECT_NAMES), 3, figsize=(11, 3.4 * len(OBJECT_NAMES)))
     lim = float(np.abs(true).max()) * 100
     for i, name in enumerate(OBJECT_NAMES):
         t, p = true[i].reshape(R, R) * 100, pred[i].reshape(R, R) * 100
@@ -410,4 +409,3 @@ def _plot_slices(cfg: Config, pred, true, path: Path) -> None:
     fig.suptitle(f"held-out cross-section y = {cfg.slice_offset * 100:.1f} cm (object frame)")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)

@@ -1,4 +1,5 @@
-"""Small shared helpers for the tabletop experiments: files into the results directory."""
+"""Small shared helpers for the tabletop experiments: files into the results directory, and figures
+(`subplots`, matplotlib's `Figure` without pyplot: the caller's backend is left alone)."""
 
 from __future__ import annotations
 
@@ -6,11 +7,9 @@ import csv
 import json
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from mjxlab.run.plots import subplots
 
 
 def write_json(path: Path, obj) -> None:
@@ -29,4 +28,4 @@ def geomspace(lo: float, hi: float, n: int) -> np.ndarray:
     return np.geomspace(lo, hi, n) if n > 1 else np.array([lo])
 
 
-__all__ = ["plt", "write_json", "write_csv", "geomspace"]
+__all__ = ["subplots", "write_json", "write_csv", "geomspace"]

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxlab.tasks.tabletop import materials, physics
-from mjxlab.tasks.tabletop.experiments.common import geomspace, plt, write_csv, write_json
+from mjxlab.tasks.tabletop.experiments.common import geomspace, subplots, write_csv, write_json
 
 OUTCOMES = ("drops", "lifts", "crushes")
 
@@ -85,7 +85,7 @@ def _plot(cfg, forces, predicted, simulated, f_min, f_max, path):
     from matplotlib.colors import ListedColormap
 
     cmap = ListedColormap(["0.6", "tab:green", "tab:red"])
-    fig, ax = plt.subplots(1, 2, figsize=(12, 0.6 * len(cfg.materials) + 1.8), sharey=True)
+    fig, ax = subplots(1, 2, figsize=(12, 0.6 * len(cfg.materials) + 1.8), sharey=True)
     edges = np.concatenate([[forces[0] / 1.05], np.sqrt(forces[1:] * forces[:-1]), [forces[-1] * 1.05]])
     for a, grid, title in ((ax[0], predicted, "closed form"), (ax[1], simulated, "MJX grasp-and-lift")):
         a.pcolormesh(edges, np.arange(len(cfg.materials) + 1), grid, cmap=cmap, vmin=0, vmax=2)
@@ -98,4 +98,3 @@ def _plot(cfg, forces, predicted, simulated, f_min, f_max, path):
     ax[0].set_yticks(np.arange(len(cfg.materials)) + 0.5, cfg.materials)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)

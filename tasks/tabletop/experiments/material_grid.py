@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxlab.tasks.tabletop import materials, physics
-from mjxlab.tasks.tabletop.experiments.common import geomspace, plt, write_csv, write_json
+from mjxlab.tasks.tabletop.experiments.common import geomspace, subplots, write_csv, write_json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -213,7 +213,7 @@ def run(cfg: Config, out_dir: Path) -> dict:
 
 def _plot(cfg, results, true_m, true_mu, path):
     n = len(cfg.materials)
-    fig, ax = plt.subplots(2, n + 1, figsize=(3.2 * (n + 1), 6), squeeze=False)
+    fig, ax = subplots(2, n + 1, figsize=(3.2 * (n + 1), 6), squeeze=False)
     x = np.arange(1, cfg.max_pushes + 1)
     for i, name in enumerate(cfg.materials):
         for pol, c in (("random", "tab:blue"), ("eig", "tab:green")):
@@ -236,4 +236,3 @@ def _plot(cfg, results, true_m, true_mu, path):
     ax[1, n].axis("off")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)

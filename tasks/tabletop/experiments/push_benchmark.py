@@ -29,7 +29,7 @@ import numpy as np
 import optax
 
 from mjxlab.tasks.tabletop import physics, render, scenes, sdf
-from mjxlab.tasks.tabletop.experiments.common import plt, write_csv, write_json
+from mjxlab.tasks.tabletop.experiments.common import subplots, write_csv, write_json
 
 TEST_CAMERAS = ("top", "angle1")
 
@@ -303,7 +303,7 @@ def run(cfg: Config, out_dir: Path) -> dict:
     write_csv(out_dir / "seed_metrics.csv", per_seed)
     write_csv(out_dir / "ood_predictions.csv", rows)
     write_csv(out_dir / "utilisation_trace.csv", trace.rows or [{"t_s": 0.0, "backend": jax.default_backend()}])
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    fig, ax = subplots(1, 2, figsize=(10, 4))
     y_t = np.array([r["target_m"] for r in rows])
     for k, c in (("image", "tab:blue"), ("cnn", "tab:purple"), ("state", "tab:green")):
         ax[0].scatter(y_t, [r[f"{k}_pred_m"] for r in rows], s=4, color=c, label=k, alpha=0.6)
@@ -318,5 +318,4 @@ def run(cfg: Config, out_dir: Path) -> dict:
     ax[1].legend()
     fig.tight_layout()
     fig.savefig(out_dir / "benchmark.png", dpi=110)
-    plt.close(fig)
     return metrics

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxlab.tasks.tabletop import physics, render, scenes, sdf
-from mjxlab.tasks.tabletop.experiments.common import geomspace, plt, write_csv, write_json
+from mjxlab.tasks.tabletop.experiments.common import geomspace, subplots, write_csv, write_json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,7 +74,7 @@ def run(cfg: Config, out_dir: Path) -> dict:
         rows.append(row)
     write_csv(out_dir / "force_sweep.csv", rows)
     # plots: sweep (log) and trajectories at plot_force
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    fig, ax = subplots(1, 2, figsize=(11, 4))
     for j, (k, c) in enumerate(zip(pair, ("tab:gray", "tab:orange"))):
         ax[0].loglog(forces, np.maximum(gt[j], 1e-7), "o", color=c, label=f"{k} MJX")
         ax[0].loglog(forces, np.maximum(coul[j], 1e-7), "-", color=c, label=f"{k} Coulomb (state)")
@@ -90,7 +90,6 @@ def run(cfg: Config, out_dir: Path) -> dict:
     ax[1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out_dir / "force_sweep.png", dpi=120)
-    plt.close(fig)
     imax = len(forces) - 1
     metrics = {
         "images_identical": image_diff == 0.0,
