@@ -35,4 +35,5 @@ train:
   phase3a: {steps: 40, lr: 3.0e-3, log_every: 20, checkpoint_every: 20}
   phase3b: {steps: 40, lr: 3.0e-3, log_every: 20, checkpoint_every: 20}
 end_to_end: {warmup_lr: 3.0e-4, lr: 3.0e-3, refine_lr: 1.0e-3, log_every: 20, checkpoint_every: 50}
-eval: {scenes: 64}
+# query accuracy (mjxlab eval): 4 scenes, no what-if (it compiles the MJX settle); full: 64 with it
+eval: {scenes: 64, query_scenes: 4, query_what_if: false}

@@ -18,7 +18,10 @@ objects, padded with "no object" columns to a square [S, S] cost, by the Hungari
     masks     BCE of each matched slot's attention map (softmax over slots, so in [0, 1]) vs the
               object's segmentation mask averaged onto the feature grid;
     sdf       the belief field (field.py) conditioned on the matched z_i, queried at points in
-              the object's local frame, against the analytic SDF (data.sdf_samples), in sdf_unit^2.
+              the object's local frame, against the analytic SDF (data.sdf_samples), in sdf_unit^2;
+    material  the same field's density and friction heads at those points against the catalogue
+              (log-normal regression + sigma NLL, `material_weight`), so the query API's grasp
+              band has beliefs to read; appearance hides the material, so they stay uncertain.
 
 Symmetric objects make the quaternion target ambiguous (a sphere has no orientation, a box is
 symmetric under 180-degree yaw); the quaternion term is therefore weighted low and the
@@ -37,6 +40,7 @@ import optax
 from mjxlab.config import ConfigError
 from mjxlab.tasks.field_graph import data as data_lib
 from mjxlab.tasks.field_graph import field as field_lib
+from mjxlab.tasks.tabletop import materials as mat_lib
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +72,9 @@ class EncoderLossConfig:
     sdf_points: int = 256  # per matched object per step
     sdf_unit: float = 0.01  # m: the SDF loss counts errors in cm
     sdf_clamp: float = 0.05  # m, DeepSDF truncation
+    material_weight: float = 0.1  # density + friction heads of the field (material_terms); 0 = off
+    friction_shell: float = 0.005  # m: friction is supervised within this distance of the surface
+    uncertainty_weight: float = 0.05  # of the material sigma NLLs (they go negative as sigmas shrink)
 
 
 def check(cfg: EncoderConfig, max_objects: int) -> None:
@@ -250,7 +257,26 @@ def scene_losses(out: dict, slot_of: jax.Array, scene: data_lib.SceneBatch, view
     terms = {"pose": pose, "exist": exist, "contact": contact, "mask": mask, "sdf": sdf}
     total = (loss_cfg.pose_weight * pose + loss_cfg.exist_weight * exist + loss_cfg.contact_weight * contact
              + loss_cfg.mask_weight * mask + loss_cfg.sdf_weight * sdf)
+    if loss_cfg.material_weight > 0:
+        terms |= material_terms(out["z"][slot_of], points, true_sdf, gt, ex, field_apply, field_params, loss_cfg)
+        total = total + loss_cfg.material_weight * (terms["density"] + terms["friction"] + terms["material_nll"])
     return total, terms
+
+
+def material_terms(z, points, true_sdf, gt, ex, field_apply, field_params, loss_cfg: EncoderLossConfig) -> dict:
+    """The field's density (at points inside each object) and friction (within `friction_shell`
+    of its surface) against the catalogue, as log-normal regressions + sigma NLLs. Colour is drawn
+    independently of the material, so from pixels alone these beliefs can only learn what shape
+    and size tell about the material; their sigmas say how little that is."""
+    density = mat_lib.table()["density"][gt.material]
+    f = jax.vmap(lambda zi, p: field_apply(field_params, p, None, None, zi))(z, points)  # d=None: 3-axis mean
+    inside = (true_sdf < 0) * ex[:, None]
+    shell = (jnp.abs(true_sdf) < loss_cfg.friction_shell) * ex[:, None]
+    dens, dens_nll = field_lib.lognormal_terms(f["density_log_mean"], f["density_log_sigma"],
+                                               jnp.broadcast_to(density[:, None], inside.shape), inside)
+    fric, fric_nll = field_lib.lognormal_terms(f["friction_log_mean"], f["friction_log_sigma"],
+                                               jnp.broadcast_to(gt.friction[:, None], shell.shape), shell)
+    return {"density": dens, "friction": fric, "material_nll": loss_cfg.uncertainty_weight * (dens_nll + fric_nll)}
 
 
 def scene_metrics(out: dict, slot_of: jax.Array, scene: data_lib.SceneBatch, field_apply, field_params, key: jax.Array,

@@ -320,6 +320,25 @@ class AppearanceBranch(nn.Module):
         return nn.Dense(4)(act(nn.Dense(self.width)(y)))
 
 
+@dataclasses.dataclass(frozen=True)
+class FieldConfig:
+    """BeliefField sizes for configs (the seed's by default): Experiment D's `field:` and the
+    pipeline's `field:` keys."""
+    latent_dim: int | None = None  # None: the encoder's latent_dim in the pipeline, 128 in Experiment D
+    width: int = 256
+    depth: int = 6
+    pos_frequencies: int = 6
+    dir_frequencies: int = 4
+    time_frequencies: int = 2
+    num_classes: int = 32
+    position_scale: float = 0.1
+    gate_width: float = 0.01
+    activation: str = "silu"
+
+    def build(self, default_latent_dim: int = 128) -> BeliefField:
+        return BeliefField(**(dataclasses.asdict(self) | {"latent_dim": self.latent_dim or default_latent_dim}))
+
+
 @functools.lru_cache(maxsize=16)
 def _jitted_init(field: BeliefField):
     # jitted and cached per field: eager init dispatches every op one by one, and a fresh
@@ -393,3 +412,16 @@ def sdf_loss(field_apply: FieldApply, params, z: jax.Array, points: jax.Array, t
     if clamp is not None:
         pred, true_sdf = jnp.clip(pred, -clamp, clamp), jnp.clip(true_sdf, -clamp, clamp)
     return jnp.mean((pred - true_sdf) ** 2)
+
+
+def lognormal_terms(log_mean: jax.Array, log_sigma: jax.Array, target: jax.Array,
+                    weight: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """(log-space squared error, NLL of the sigma with the mean held fixed) of a log-normal head
+    against positive targets, averaged (with `weight` [...] if given). The stop-gradient lets the
+    uncertainty head learn without pulling the mean."""
+    err = jnp.log(target) - log_mean
+    nll = jnp.log(log_sigma) + 0.5 * (jax.lax.stop_gradient(err) / log_sigma) ** 2
+    if weight is None:
+        return jnp.mean(err**2), jnp.mean(nll)
+    total = jnp.maximum(jnp.sum(weight), 1.0)
+    return jnp.sum(weight * err**2) / total, jnp.sum(weight * nll) / total

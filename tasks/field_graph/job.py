@@ -48,6 +48,7 @@ from . import data as data_lib
 from . import demos as demos_lib
 from . import encoder as enc_lib
 from . import field as field_lib
+from . import query_eval
 from . import text as text_lib
 from . import vectorizer as vec_lib
 
@@ -65,17 +66,6 @@ EVAL_VIEWS = (0, 2)  # front and angle1: the two cameras of the held-out retriev
 
 
 # ----------------------------------------------------------------------------- config
-
-
-@dataclass(frozen=True)
-class FieldConfig:
-    """Sizes of the belief field (field.BeliefField); its latent_dim is encoder.latent_dim."""
-    width: int = 256
-    depth: int = 6
-    pos_frequencies: int = 6
-    dir_frequencies: int = 4
-    time_frequencies: int = 2
-    num_classes: int = 32
 
 
 @dataclass(frozen=True)
@@ -132,6 +122,9 @@ class EvalConfig:
     retrieval_acc: float = 0.9
     text_retrieval_acc: float = 0.9
     task_success: float = 0.8
+    # the query API from predicted beliefs vs ground truth (query_eval.py), in `mjxlab eval`
+    query_scenes: int = 64  # 0 = skip
+    query_what_if: bool = True  # steps MJX twice per object: the slow part on a CPU
 
 
 @dataclass(frozen=True)
@@ -141,7 +134,7 @@ class Config:
     scenes: data_lib.SceneDataConfig = dataclasses.field(default_factory=data_lib.SceneDataConfig)
     encoder: enc_lib.EncoderConfig = dataclasses.field(default_factory=enc_lib.EncoderConfig)
     encoder_loss: enc_lib.EncoderLossConfig = dataclasses.field(default_factory=enc_lib.EncoderLossConfig)
-    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    field: field_lib.FieldConfig = dataclasses.field(default_factory=field_lib.FieldConfig)
     vectorizer: vec_lib.VectorizerConfig = dataclasses.field(default_factory=vec_lib.VectorizerConfig)
     cross: cross_lib.CrossEncoderConfig = dataclasses.field(default_factory=cross_lib.CrossEncoderConfig)
     reach: demos_lib.ReachConfig = dataclasses.field(default_factory=demos_lib.ReachConfig)
@@ -165,6 +158,9 @@ def check(cfg: Config) -> None:
     if cfg.encoder.image_size != cfg.scenes.image_size:
         raise ConfigError(f"encoder.image_size ({cfg.encoder.image_size}) must equal scenes.image_size "
                           f"({cfg.scenes.image_size}): the encoder sees the images as rendered")
+    if cfg.field.latent_dim not in (None, cfg.encoder.latent_dim):
+        raise ConfigError(f"field.latent_dim={cfg.field.latent_dim} but encoder.latent_dim={cfg.encoder.latent_dim}: the "
+                          "field reads the encoder's slot latents; drop field.latent_dim (it follows the encoder)")
     data_lib.check(cfg.scenes)
     enc_lib.check(cfg.encoder, cfg.scenes.max_objects)
     vec_lib.check(cfg.vectorizer)
@@ -202,10 +198,7 @@ class Models(NamedTuple):
 
 
 def build_models(cfg: Config) -> Models:
-    f = cfg.field
-    belief = field_lib.BeliefField(latent_dim=cfg.encoder.latent_dim, width=f.width, depth=f.depth,
-                                   pos_frequencies=f.pos_frequencies, dir_frequencies=f.dir_frequencies,
-                                   time_frequencies=f.time_frequencies, num_classes=f.num_classes)
+    belief = cfg.field.build(default_latent_dim=cfg.encoder.latent_dim)
     text_len = max(text_lib.description_length(cfg.scenes.max_objects), text_lib.INSTRUCTION_LENGTH)
     return Models(enc_lib.Encoder(cfg.encoder), belief, vec_lib.StateVectorizer(cfg.vectorizer),
                   cross_lib.CrossEncoder(cfg.cross, text_len))
@@ -538,6 +531,25 @@ def make_e2e_update(models: Models, cfg: Config, tx: optax.GradientTransformatio
 # ----------------------------------------------------------------------------- evaluation
 
 
+@functools.lru_cache(maxsize=4)
+def make_slot_reader(cfg: Config):
+    """(params, image [H, W, 3], objects) -> what the encoder believes about each object of one
+    scene: the Hungarian-matched slot's existence probability, position, unit quaternion, latent
+    z and the contact probabilities between matched slots (jitted; query_eval.py reads it)."""
+    models = build_models(cfg)
+
+    def read(params, image, objects):
+        out = encode(models, params, image[None])
+        slot_of = matched_slots(cfg, out, jax.tree.map(lambda x: x[None], objects))[0, :objects.pos.shape[0]]
+        out = jax.tree.map(lambda x: x[0], out)
+        quat = out["quat"][slot_of]
+        return {"exist_prob": jax.nn.sigmoid(out["exist_logit"][slot_of]), "pos": out["pos"][slot_of],
+                "quat": quat / jnp.linalg.norm(quat, axis=-1, keepdims=True), "z": out["z"][slot_of],
+                "contact_prob": jax.nn.sigmoid(out["contact_logit"][slot_of[:, None], slot_of[None, :]])}
+
+    return jax.jit(read)
+
+
 def make_eval_chunk(cfg: Config):
     """One jitted program computing every metric's raw material on a chunk of held-out scenes:
     (params, SceneBatch of train.batch_size scenes, key) -> dict. Cached per config; `eval.*`
@@ -827,8 +839,9 @@ EVAL_OPTION_KEYS = tuple(f.name for f in dataclasses.fields(EvalConfig))
 
 
 def evaluate(run: RunDir, **options) -> dict:
-    """Held-out metrics of the finished schedule(s) and the phase targets reached, written to
-    <run>/eval/targets.json. Options override `eval.*` keys (e.g. scenes=256); the CLI's generic
+    """Held-out metrics of the finished schedule(s), the phase targets reached and the query
+    API's accuracy from predicted beliefs (query_eval.py), written to <run>/eval/targets.json.
+    Options override `eval.*` keys (e.g. scenes=256); the CLI's generic
     `seeds` option is the number of held-out scenes; `track` and `video` do not apply here."""
     cfg: Config = run.load_config()
     opts = {k: v for k, v in options.items() if v is not None and k != "video"}
@@ -841,12 +854,20 @@ def evaluate(run: RunDir, **options) -> dict:
         raise ConfigError(f"unknown evaluation option(s) {', '.join(unknown)}; valid: {', '.join(EVAL_OPTION_KEYS)}")
     cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, **opts))
     evaluator = Evaluator(cfg)
-    result = {}
+    result, query_rows = {}, {}
     for schedule in schedules(cfg):
-        metrics = evaluator(load_final_params(run, cfg, schedule))
+        params = load_final_params(run, cfg, schedule)
+        metrics = evaluator(params)
         result[schedule] = {"metrics": metrics, "targets": targets_report(cfg, metrics)}
+        if cfg.eval.query_scenes > 0:
+            queries = query_eval.evaluate(cfg, params, make_slot_reader(cfg), build_models(cfg).field, cfg.eval.query_scenes,
+                                          cfg.eval.seed, cfg.eval.query_what_if)
+            query_rows[schedule] = queries.pop("rows")
+            result[schedule]["queries"] = queries
     run.eval.mkdir(exist_ok=True)
     (run.eval / "targets.json").write_text(json.dumps(result, indent=2))
+    if query_rows:  # every answer pair, for a closer look
+        (run.eval / "query_rows.json").write_text(json.dumps(query_rows, indent=1, default=str))
     return result
 
 

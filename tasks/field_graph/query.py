@@ -155,8 +155,7 @@ class FieldBeliefs:
             if not (d / f).is_file():
                 raise FileNotFoundError(f"{d / f} is missing: run `mjxlab experiment neural_field CONFIG` and pass "
                                         "its results directory")
-        fcfg = nf.FieldConfig(**json.loads((d / "field_config.json").read_text()))
-        field = fcfg.build()
+        field = field_lib.FieldConfig(**json.loads((d / "field_config.json").read_text())).build()
         template = nf.init_trainable(field, jax.random.PRNGKey(0))
         trained = flax.serialization.from_bytes(template, (d / "field_params.msgpack").read_bytes())
         N = len(slots)
@@ -330,14 +329,17 @@ class SceneQuery:
     @classmethod
     def predicted(cls, beliefs: FieldBeliefs, scene_cfg: scenes.SceneConfig | None = None,
                   template: scenes.Objects | None = None) -> "SceneQuery":
-        """`template` gives MJX primitives for dreaming; its mass and friction are replaced by
-        the field's beliefs (so what-if simulates what the robot believes, not the truth)."""
+        """`template` gives MJX primitives for dreaming; its poses, masses and frictions are
+        replaced by the beliefs (so what-if simulates what the robot believes, not the truth), and
+        its objects that the beliefs do not hold to exist are parked off the table."""
         if template is not None:
+            believed = np.asarray(beliefs.exists) & np.asarray(template.exists)
             summary = [jax.device_get(_object_summary(beliefs, k)) for k in range(beliefs.pos.shape[0])]
-            template = template.replace(
-                mass=jnp.array([float(s["mass"][0]) for s in summary], jnp.float32),
-                friction=jnp.array([float(s["friction"][0]) for s in summary], jnp.float32),
-                pos=beliefs.pos, quat=beliefs.quat)
+            keep = lambda belief, old: jnp.where(believed.reshape(-1, *[1] * (old.ndim - 1)), belief, old)  # noqa: E731
+            template = park(template.replace(
+                mass=keep(jnp.array([float(s["mass"][0]) for s in summary], jnp.float32), template.mass),
+                friction=keep(jnp.array([float(s["friction"][0]) for s in summary], jnp.float32), template.friction),
+                pos=keep(beliefs.pos, template.pos), quat=keep(beliefs.quat, template.quat)), ~believed)
         return cls(beliefs, scene_cfg, template)
 
     @property
@@ -480,12 +482,7 @@ class SceneQuery:
                              "for a predicted scene, template=)")
         cfg = self.scene_cfg if settle_steps is None else dataclasses.replace(self.scene_cfg, settle_steps=settle_steps)
         obj = jax.tree.map(jnp.asarray, self.scene_objects)
-        hk = scenes.half_height(obj.shape[i], obj.size[i])
-        parked = jnp.stack([2.0 + 0.3 * i, 2.0, hk])  # where the generator parks empty slots
-        removed = obj.replace(exists=obj.exists.at[i].set(False), pos=obj.pos.at[i].set(parked),
-                              quat=obj.quat.at[i].set(jnp.array([1.0, 0, 0, 0])),
-                              support=obj.support.at[i].set(scenes.NO_SUPPORT))
-        after = jax.device_get(_settle(cfg)(removed))
+        after = jax.device_get(_settle(cfg)(park(obj, np.arange(obj.pos.shape[0]) == i)))
         before_z, after_z = np.asarray(obj.pos[:, 2]), np.asarray(after.objects.pos[:, 2])
         drop = before_z - after_z
         others = [k for k in range(obj.pos.shape[0]) if bool(obj.exists[k]) and k != i]
@@ -506,6 +503,17 @@ class SceneQuery:
 
 
 QUESTIONS = ("sdf", "normal", "material", "grasp_band", "support_chain", "contact_response", "what_if_remove")
+
+
+def park(obj: scenes.Objects, mask) -> scenes.Objects:
+    """Take the slots in `mask` [N] out of the scene: parked off the table, where the generator
+    parks empty slots (they still simulate there, alone)."""
+    mask = jnp.asarray(mask)
+    k = jnp.arange(obj.pos.shape[0])
+    parked = jnp.stack([2.0 + 0.3 * k, jnp.full(k.shape, 2.0), scenes.half_height(obj.shape, obj.size)], -1)
+    return obj.replace(exists=obj.exists & ~mask, pos=jnp.where(mask[:, None], parked, obj.pos),
+                       quat=jnp.where(mask[:, None], jnp.array([1.0, 0, 0, 0]), obj.quat),
+                       support=jnp.where(mask, scenes.NO_SUPPORT, obj.support))
 
 
 def _supervision(backend: str, head: str) -> str:

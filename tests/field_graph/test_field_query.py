@@ -13,6 +13,7 @@ import pytest
 from mjxlab import config
 from mjxlab.tasks.field_graph import field as F
 from mjxlab.tasks.field_graph import query as Q
+from mjxlab.tasks.field_graph import query_eval
 from mjxlab.tasks.field_graph.experiments import neural_field
 from mjxlab.tasks.tabletop import materials, scenes, sdf
 
@@ -193,3 +194,53 @@ def test_what_if_remove_the_support_makes_the_ball_fall(scene):
     assert gone["height_drop_m"]["1"] == pytest.approx(2 * BOX_HALF[2], abs=0.01)  # onto the table
     assert gone["support_after"]["1"] == [1, -1]
     assert q.what_if_remove(1)["falls"] == []  # lifting the ball off leaves the block standing
+
+
+# ----------------------------------------------------------------------------- query accuracy (query_eval)
+
+
+def test_graph_support_puts_the_higher_of_two_touching_objects_on_the_lower():
+    pos = np.array([[0, 0, 0.02], [0, 0, 0.07], [0.2, 0, 0.02], [0.4, 0, 0.3]])
+    contact = np.array([[0, 0.9, 0.1, 0], [0.9, 0, 0.2, 0], [0.1, 0.2, 0, 0], [0, 0, 0, 0]])
+    on = query_eval.graph_support(pos, contact, exists=np.array([True, True, True, False]))
+    expected = np.zeros((4, 5), bool)
+    expected[0, 4] = expected[2, 4] = True  # on the table
+    expected[1, 0] = True  # touching 0 and higher: on 0, not on the table
+    np.testing.assert_array_equal(on, expected)
+
+
+def test_query_accuracy_of_the_truth_against_itself_is_perfect_and_a_wrong_belief_is_counted(scene):
+    _, _, q = scene
+    perfect = query_eval.summarize(query_eval.compare_scene(q, q, what_if=True))
+    assert perfect["objects"] == 2 and perfect["detected_fraction"] == 1
+    assert perfect["grasp_band"]["f_min_within_factor"] == 1 and perfect["grasp_band"]["f_min_95_coverage"] == 1
+    assert perfect["support_chain"] == {"exact_accuracy": 1, "baseline_all_on_table": 0.5, "stacked_fraction_true": 0.5}
+    # remove the block: the ball falls; remove the ball: nothing does
+    assert perfect["what_if_remove"] == {"exact_accuracy": 1, "baseline_nothing_falls": 0.5, "per_object_accuracy": 1,
+                                         "removals_with_a_fall_true": 0.5}
+    b = q.beliefs
+    on_table = np.zeros((2, 3), bool)
+    on_table[:, 2] = True  # believes the ball rests on the table
+    wrong = dataclasses.replace(q, beliefs=b.replace(on=jnp.asarray(on_table), objects=b.objects.replace(mass=2 * b.objects.mass)))
+    scores = query_eval.summarize(query_eval.compare_scene(q, wrong, what_if=False))
+    assert scores["support_chain"]["exact_accuracy"] == 0.5  # the block's chain is still right
+    assert scores["grasp_band"]["f_min_within_factor"] == 0 and scores["grasp_band"]["f_min_95_coverage"] == 0
+    assert scores["grasp_band"]["mass_median_abs_log_ratio"] == pytest.approx(math.log(2), rel=1e-5)
+    assert "what_if_remove" not in scores
+
+
+def test_predicted_query_parks_an_object_the_encoder_did_not_see(scene, tiny):
+    obj, labels, q = scene
+    variables, _ = tiny
+    pred = {"exist_prob": np.array([0.9, 0.2]), "pos": np.asarray(labels.objects.pos), "quat": np.asarray(labels.objects.quat),
+            "z": np.zeros((2, TINY.latent_dim), np.float32), "contact_prob": np.array([[0, 0.9], [0.9, 0]])}
+    p = query_eval.predicted_query(TINY, {"field": variables}, pred, labels.objects, SCENE_CFG)
+    assert p.backend == "belief_field" and p.support_chain(0)["chain"] == [0, -1]
+    assert list(np.asarray(p.scene_objects.exists)) == [True, False]
+    assert float(p.scene_objects.pos[1, 0]) == pytest.approx(2.3)  # where the generator parks slot 1
+    with pytest.raises(ValueError, match="not in the scene"):
+        p.grasp_band(1)
+    rows = query_eval.compare_scene(q, p, what_if=False)
+    assert [r["detected"] for r in rows] == [True, False]
+    scores = query_eval.summarize(rows)
+    assert scores["detected_fraction"] == 0.5 and scores["support_chain"]["exact_accuracy"] == 0.5

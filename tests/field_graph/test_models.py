@@ -125,6 +125,11 @@ def test_swapped_materials_are_a_hard_negative(cfg, init, scenes):
         vec_lib.check(vec_lib.VectorizerConfig(physics_input="none", hard_negatives=True))
 
 
+def test_a_field_latent_size_that_disagrees_with_the_encoder_is_refused_by_name():
+    with pytest.raises(config_lib.ConfigError, match="field.latent_dim=64 but encoder.latent_dim=16"):
+        job.check(config_lib.load_config(QUICK, ["field.latent_dim=64"]))
+
+
 def test_scene_text_round_trips_through_the_generator_vocabulary(scenes):
     obj = jax.tree.map(lambda x: x[0], scenes.objects)
     ids = np.asarray(jax.jit(text_lib.describe)(obj))
@@ -195,3 +200,8 @@ def test_quick_pipeline_trains_every_phase_and_resumes(tmp_path, capsys):
     assert set(report["staged"]["targets"]) >= {"phase1/pos_err_cm", "phase1/contact_f1", "phase2/probe_r2_mass",
                                                 "phase2/retrieval_acc", "phase3a/text_retrieval_acc", "phase3b/task_success"}
     assert (run.eval / "targets.json").is_file()
+    queries = report["staged"]["queries"]  # the query API from the pipeline's beliefs vs the truth
+    assert queries["scenes"] == 4 and queries["objects"] >= 4
+    assert {"grasp_band", "support_chain"} <= set(queries) and "what_if_remove" not in queries
+    rows = json.loads((run.eval / "query_rows.json").read_text())["staged"]
+    assert len(rows) == queries["objects"] and all("chain_true" in r for r in rows)

@@ -45,26 +45,8 @@ SUPERVISED = ("sdf", "density", "friction")  # what this experiment trains; see 
 
 
 @dataclasses.dataclass(frozen=True)
-class FieldConfig:
-    """BeliefField hyper-parameters (the seed's sizes by default)."""
-    latent_dim: int = 128
-    width: int = 256
-    depth: int = 6
-    pos_frequencies: int = 6
-    dir_frequencies: int = 4
-    time_frequencies: int = 2
-    num_classes: int = 32
-    position_scale: float = 0.1
-    gate_width: float = 0.01
-    activation: str = "silu"
-
-    def build(self) -> field_lib.BeliefField:
-        return field_lib.BeliefField(**dataclasses.asdict(self))
-
-
-@dataclasses.dataclass(frozen=True)
 class Config:
-    field: FieldConfig = FieldConfig()
+    field: field_lib.FieldConfig = field_lib.FieldConfig()
     # the three objects (MuJoCo size convention, metres) and their catalogue materials
     block_half: tuple[float, float, float] = (0.03, 0.02, 0.025)
     block_material: str = "wood"
@@ -151,13 +133,6 @@ def sample_points(key, shape, size, cfg: Config):
     return near, uniform, material_pts, dirs / jnp.linalg.norm(dirs, axis=-1, keepdims=True)
 
 
-def _lognormal_terms(log_mean, log_sigma, target):
-    """(log-space squared error, NLL of sigma with the mean held fixed)."""
-    err = jnp.log(target) - log_mean
-    nll = jnp.log(log_sigma) + 0.5 * (jax.lax.stop_gradient(err) / log_sigma) ** 2
-    return jnp.mean(err**2), jnp.mean(nll)
-
-
 def object_losses(apply_fn, variables, z, key, obj, cfg: Config) -> dict[str, jax.Array]:
     near, uniform, surface, dirs = sample_points(key, obj["shape"], obj["size"], cfg)
     pts = jnp.concatenate([near, uniform])
@@ -167,8 +142,8 @@ def object_losses(apply_fn, variables, z, key, obj, cfg: Config) -> dict[str, ja
     sig = geo["sdf_sigma"] / cfg.sdf_unit
     sdf_nll = jnp.mean(jnp.log(sig) + 0.5 * (jax.lax.stop_gradient(err) / sig) ** 2)
     mat = apply_fn(variables, surface, dirs, None, z)
-    dens, dens_nll = _lognormal_terms(mat["density_log_mean"], mat["density_log_sigma"], obj["density"])
-    fric, fric_nll = _lognormal_terms(mat["friction_log_mean"], mat["friction_log_sigma"], obj["friction"])
+    dens, dens_nll = field_lib.lognormal_terms(mat["density_log_mean"], mat["density_log_sigma"], obj["density"])
+    fric, fric_nll = field_lib.lognormal_terms(mat["friction_log_mean"], mat["friction_log_sigma"], obj["friction"])
     return {"sdf": jnp.mean(err**2), "density": dens, "friction": fric, "nll": sdf_nll + dens_nll + fric_nll}
 
 
@@ -367,7 +342,7 @@ def run(cfg: Config, out_dir: Path) -> dict:
     _plot_convergence(log, out_dir / "convergence.png")
     _plot_slices(cfg, pred, true, out_dir / "sdf_slices.png")
     (out_dir / "field_params.msgpack").write_bytes(flax.serialization.to_bytes(jax.device_get(trainable)))
-    (out_dir / "field_config.json").write_text(json.dumps(dataclasses.asdict(cfg.field), indent=1))
+    (out_dir / "field_config.json").write_text(json.dumps(dataclasses.asdict(cfg.field) | {"latent_dim": field.latent_dim}, indent=1))
     write_json(out_dir / "neural_field.json", {"config": dataclasses.asdict(cfg), "metrics": metrics,
                                                 "objects": per_object, "curves": log,
                                                 "head_supervision": field_lib.HEAD_SUPERVISION})
