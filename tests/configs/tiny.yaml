@@ -16,7 +16,7 @@ ppo:
   num_minibatches: 2
   total_env_steps: 384
   updates_per_chunk: 2
-  unroll_update: true
+  unroll_update: false  # XLA:CPU compiles the unrolled update (20 gradient steps per chunk here) ~6x slower
 loop:
   eval_every_chunks: 3
   checkpoint_every_chunks: 2
