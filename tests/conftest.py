@@ -23,31 +23,34 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the first process of the se
 else:
     _CACHE_DIR = None
 
-# Rough seconds on two busy cores (`--durations`), fixture set-up included, of the expensive tests;
-# a group of tests that share a fixture goes by its most expensive entry. Scheduled longest first,
-# everything else keeps its collection order after them.
+# Rough seconds of the expensive tests on 2 cores (`--durations`, this file in effect), fixture set-up
+# included; a group of tests that share a fixture goes by its most expensive entry. They are
+# scheduled longest first; everything else keeps its collection order after them.
 COST = {
-    "tests/test_notebooks.py::test_field_graph_notebook_runs": 560,
-    "tests/field_graph/test_models.py::test_swapped_materials_are_a_hard_negative": 440,  # the whole module
-    "tests/tabletop/test_scenes.py::test_contacts_reproduce_the_support_relation": 290,
-    "tests/test_cli_train.py::test_training_writes_a_complete_run_directory": 260,
-    "tests/lane_keeping/test_env.py::test_mjx_robot_tracks_the_kinematic_model": 200,
-    "tests/test_cli_train.py::test_kill_then_resume": 190,
-    "tests/arm/test_act.py::test_act_trains_and_its_loss_falls": 180,
-    "tests/export/test_export_act.py::test_parity_report_on_recorded_frames": 175,
-    "tests/field_graph/test_field_query.py::test_grasp_band_is_m_g_over_two_mu": 150,
-    "tests/test_parallel.py::test_env_batch_split_over_four_devices_matches_one_device": 120,
-    "tests/test_notebooks.py::test_notebook_runs_and_shows_its_figures": 120,
-    "tests/test_ppo.py::test_unrolled_update_equals_looped_update": 100,
-    "tests/test_ppo.py::test_ppo_learns_the_toy_task": 75,
-    "tests/tabletop/test_experiments.py": 60,
-    "tests/export/test_export_lane.py::test_parity_report_recorded_observations_and_closed_loop": 60,
-    "tests/test_cli_train.py::test_nan_stops": 50,
+    "tests/test_notebooks.py::test_field_graph_notebook_runs": 125,
+    "tests/test_notebooks.py::test_notebook_runs_and_shows_its_figures": 110,
+    "tests/arm/test_act.py::test_act_trains_and_its_loss_falls": 90,  # with the tests/arm demos
+    "tests/field_graph/test_models.py::test_swapped_materials_are_a_hard_negative": 85,  # the module's fixtures
+    "tests/tabletop/test_scenes.py::test_contacts_reproduce_the_support_relation": 70,
+    "tests/export/test_export_act.py::test_parity_report_on_recorded_frames": 70,
+    "tests/test_cli_train.py::test_training_writes_a_complete_run_directory": 65,
+    "tests/lane_keeping/test_env.py::test_mjx_robot_tracks_the_kinematic_model": 60,
+    "tests/field_graph/test_models.py::test_quick_pipeline_trains_every_phase_and_resumes": 60,
+    "tests/field_graph/test_field_query.py::test_grasp_band_is_m_g_over_two_mu": 55,
+    "tests/test_cli_train.py::test_kill_then_resume": 55,
     "tests/test_sweep.py::test_submitit_local_job_array": 40,
-    "tests/test_ppo.py": 40,
-    "tests/tabletop/test_geometry.py": 40,
-    "tests/field_graph/test_field_query.py::test_quick_config_training_lowers_the_loss": 40,
-    "tests/test_cli_train.py::test_typo_in_config_fails_fast": 10,
+    "tests/export/test_export_lane.py::test_parity_report_recorded_observations_and_closed_loop": 35,
+    "tests/test_parallel.py::test_env_batch_split_over_four_devices_matches_one_device": 35,
+    "tests/tabletop/test_experiments.py::test_push_benchmark": 35,
+    "tests/tabletop/test_experiments.py": 25,
+    "tests/test_ppo.py::test_unrolled_update_equals_looped_update": 20,
+    "tests/test_cli_train.py::test_nan_stops": 15,
+    "tests/test_ppo.py::test_ppo_learns_the_toy_task": 15,
+    "tests/field_graph/test_field_query.py::test_quick_config_training_lowers_the_loss": 15,
+    "tests/tabletop/test_geometry.py::test_depth_matches_mjx_ray": 12,
+    "tests/test_ppo.py": 8,
+    "tests/tabletop/test_geometry.py": 7,
+    "tests/test_cli_train.py::test_typo_in_config_fails_fast": 7,
 }
 
 
