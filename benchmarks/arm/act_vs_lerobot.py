@@ -134,8 +134,7 @@ def stage_ours(args) -> dict:
     data_np = {k: data_np[k] for k in ("image", "state", "action", "length")}
     train_np, held_np, k = split_episodes(data_np, args.holdout)
     n = int(train_np["length"].shape[0])
-    norm = Normalizer.fit(np.concatenate([train_np["state"][i, : train_np["length"][i]] for i in range(n)]),
-                          np.concatenate([train_np["action"][i, : train_np["length"][i]] for i in range(n)]))
+    norm = Normalizer.fit_episodes(train_np)
     data = {key: jnp.asarray(v) for key, v in train_np.items()}
 
     model = ACT(cfg.model)

@@ -307,8 +307,7 @@ def load(args) -> tuple:
     data = {k: data[k] for k in ("image", "state", "action", "length")}
     train, held, k = split_episodes(data, args.holdout)
     n = int(train["length"].shape[0])
-    nz = Normalizer.fit(np.concatenate([train["state"][i, : train["length"][i]] for i in range(n)]),
-                        np.concatenate([train["action"][i, : train["length"][i]] for i in range(n)]))
+    nz = Normalizer.fit_episodes(train)
     norm = {k2: np.array(getattr(nz, k2)) for k2 in ("state_mean", "state_std", "action_mean", "action_std")}
     info = {"episodes": int(data["length"].shape[0]), "train_episodes": n, "holdout_episodes": k,
             "train_frames": int(train["length"].sum()), "holdout_frames": int(held["length"].sum()), "read_seconds": read_s}

@@ -349,6 +349,13 @@ class Normalizer:
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return Normalizer(f(s.mean(0)), f(np.maximum(s.std(0), min_std)), f(a.mean(0)), f(np.maximum(a.std(0), min_std)))
 
+    @staticmethod
+    def fit_episodes(data: dict, min_std: float = 1e-2) -> "Normalizer":
+        """`fit` over the recorded frames of padded episodes (`tasks/arm/demos.read_episodes`'
+        layout: state and action [E, T, 5], length [E]); padding never enters the statistics."""
+        recorded = np.arange(np.shape(data["state"])[1])[None] < np.asarray(data["length"])[:, None]
+        return Normalizer.fit(np.asarray(data["state"])[recorded], np.asarray(data["action"])[recorded], min_std)
+
 
 def preprocess_image(image01: jax.Array) -> jax.Array:
     """RGB in [0, 1], [..., H, W, 3] -> ImageNet-normalised (what the ResNet weights expect)."""

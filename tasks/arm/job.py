@@ -186,8 +186,7 @@ def train(cfg: Config, run: RunDir, resume: bool = False) -> dict:
     demo_info = {"episodes": n_eps, "frames": int(data_np["length"].sum()), "demo_seconds": time.time() - t0}
     if "scripted_success" in data_np:
         demo_info["scripted_success"] = float(data_np.pop("scripted_success"))
-    norm = Normalizer.fit(np.concatenate([data_np["state"][i, : data_np["length"][i]] for i in range(n_eps)]),
-                          np.concatenate([data_np["action"][i, : data_np["length"][i]] for i in range(n_eps)]))
+    norm = Normalizer.fit_episodes(data_np)
     data = {k: jnp.asarray(data_np[k]) for k in ("image", "state", "action", "length")}
 
     model = ACT(cfg.model)
