@@ -319,6 +319,9 @@ class SceneQuery:
     beliefs: Beliefs
     scene_cfg: scenes.SceneConfig | None = None
     scene_objects: scenes.Objects | None = None
+    # per-object mass/friction/elastic summaries, computed once (a field integrates a grid per
+    # object for them); a query keeps its beliefs: for other beliefs build another SceneQuery
+    _summaries: dict = dataclasses.field(default_factory=dict, init=False, repr=False, compare=False)
 
     @classmethod
     def ground_truth(cls, objects: scenes.Objects, labels: scenes.Labels | None = None,
@@ -332,15 +335,21 @@ class SceneQuery:
         """`template` gives MJX primitives for dreaming; its poses, masses and frictions are
         replaced by the beliefs (so what-if simulates what the robot believes, not the truth), and
         its objects that the beliefs do not hold to exist are parked off the table."""
+        q = cls(beliefs, scene_cfg)
         if template is not None:
             believed = np.asarray(beliefs.exists) & np.asarray(template.exists)
-            summary = [jax.device_get(_object_summary(beliefs, k)) for k in range(beliefs.pos.shape[0])]
+            summary = [q._summary(k) for k in range(beliefs.pos.shape[0])]
             keep = lambda belief, old: jnp.where(believed.reshape(-1, *[1] * (old.ndim - 1)), belief, old)  # noqa: E731
-            template = park(template.replace(
+            q.scene_objects = park(template.replace(
                 mass=keep(jnp.array([float(s["mass"][0]) for s in summary], jnp.float32), template.mass),
                 friction=keep(jnp.array([float(s["friction"][0]) for s in summary], jnp.float32), template.friction),
                 pos=keep(beliefs.pos, template.pos), quat=keep(beliefs.quat, template.quat)), ~believed)
-        return cls(beliefs, scene_cfg, template)
+        return q
+
+    def _summary(self, i: int) -> dict:
+        if i not in self._summaries:
+            self._summaries[i] = jax.device_get(_object_summary(self.beliefs, i))
+        return self._summaries[i]
 
     @property
     def backend(self) -> str:
@@ -385,7 +394,7 @@ class SceneQuery:
     def grasp_band(self, i: int, g: float = G) -> dict:
         """Safe grip force range of object i: F_min = m g / (2 mu), F_max = F_crush."""
         i = self._check(i)
-        s = jax.device_get(_object_summary(self.beliefs, i))
+        s = self._summary(i)
         (m, s_m), (mu, s_mu), (crush, s_c) = s["mass"], s["friction"], s["crush"]
         f_min = float(m) * g / (2 * float(mu))
         s_f = math.hypot(float(s_m), float(s_mu))
@@ -431,9 +440,9 @@ class SceneQuery:
         else:
             upper, lower = a, b
         touching = bool(on[upper, col(lower)])
-        summ = {k: jax.device_get(_object_summary(self.beliefs, k)) for k in {upper, lower} - {TABLE}}
+        summ = {k: self._summary(k) for k in {upper, lower} - {TABLE}}
         carried = [upper, *self._carried(upper)]
-        weight = g * sum(float(jax.device_get(_object_summary(self.beliefs, k))["mass"][0]) for k in carried)
+        weight = g * sum(float(self._summary(k)["mass"][0]) for k in carried)
         N = float(normal_force) if normal_force is not None else (weight if touching else 0.0)
         mu_u = float(summ[upper]["friction"][0])
         mu_l = TABLE_FRICTION if lower == TABLE else float(summ[lower]["friction"][0])
