@@ -37,7 +37,6 @@ Metrics (per object unless said):
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 import time
@@ -152,12 +151,12 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def evaluate(cfg, params: dict, read_slots, field: field_lib.BeliefField, n_scenes: int, seed: int,
-             what_if: bool = True, settle_steps: int | None = None) -> dict:
+             what_if: bool = True) -> dict:
     """Query accuracy of the pipeline (`params` of `cfg`, a field_graph job Config) on
     `n_scenes` held-out scenes drawn from their own key stream `seed`. `read_slots(params, image,
     objects)` -> the matched slots' beliefs (job.make_slot_reader)."""
     t0 = time.time()
-    data_cfg = cfg.scenes if settle_steps is None else dataclasses.replace(cfg.scenes, settle_steps=settle_steps)
+    data_cfg = cfg.scenes
     if what_if and data_cfg.settle_steps <= 0:
         raise ValueError("the what-if queries step MJX: scenes.settle_steps must be > 0 (or turn eval.query_what_if off)")
     scene_cfg = data_lib.scene_config(data_cfg)
