@@ -250,26 +250,27 @@ def scene_losses(out: dict, slot_of: jax.Array, scene: data_lib.SceneBatch, view
 
     keys = jax.random.split(key, N)
     points, true_sdf = jax.vmap(lambda k, s, z: data_lib.sdf_samples(k, s, z, loss_cfg.sdf_points))(keys, gt.shape, gt.size)
-    per_object = jax.vmap(lambda z, p, d: field_lib.sdf_loss(field_apply, field_params, z, p, d, clamp=loss_cfg.sdf_clamp))(
-        out["z"][slot_of], points, true_sdf)
+    # one field pass for the SDF and the material heads (d=None: friction as its 3-axis mean)
+    f = jax.vmap(lambda z, p: field_apply(field_params, p, None, None, z))(out["z"][slot_of], points)
+    per_object = jax.vmap(lambda pred, true: field_lib.sdf_error(pred, true, loss_cfg.sdf_clamp))(f["sdf_mean"], true_sdf)
     sdf = _masked_mean(per_object, ex) / loss_cfg.sdf_unit**2
 
     terms = {"pose": pose, "exist": exist, "contact": contact, "mask": mask, "sdf": sdf}
     total = (loss_cfg.pose_weight * pose + loss_cfg.exist_weight * exist + loss_cfg.contact_weight * contact
              + loss_cfg.mask_weight * mask + loss_cfg.sdf_weight * sdf)
     if loss_cfg.material_weight > 0:
-        terms |= material_terms(out["z"][slot_of], points, true_sdf, gt, ex, field_apply, field_params, loss_cfg)
+        terms |= material_terms(f, true_sdf, gt, ex, loss_cfg)
         total = total + loss_cfg.material_weight * (terms["density"] + terms["friction"] + terms["material_nll"])
     return total, terms
 
 
-def material_terms(z, points, true_sdf, gt, ex, field_apply, field_params, loss_cfg: EncoderLossConfig) -> dict:
+def material_terms(f: dict, true_sdf, gt, ex, loss_cfg: EncoderLossConfig) -> dict:
     """The field's density (at points inside each object) and friction (within `friction_shell`
-    of its surface) against the catalogue, as log-normal regressions + sigma NLLs. Colour is drawn
-    independently of the material, so from pixels alone these beliefs can only learn what shape
-    and size tell about the material; their sigmas say how little that is."""
+    of its surface) against the catalogue, as log-normal regressions + sigma NLLs; `f` = the
+    field's outputs [N, P] at the SDF sample points. Colour is drawn independently of the
+    material, so from pixels alone these beliefs can only learn what shape and size tell about
+    the material; their sigmas say how little that is."""
     density = mat_lib.table()["density"][gt.material]
-    f = jax.vmap(lambda zi, p: field_apply(field_params, p, None, None, zi))(z, points)  # d=None: 3-axis mean
     inside = (true_sdf < 0) * ex[:, None]
     shell = (jnp.abs(true_sdf) < loss_cfg.friction_shell) * ex[:, None]
     dens, dens_nll = field_lib.lognormal_terms(f["density_log_mean"], f["density_log_sigma"],

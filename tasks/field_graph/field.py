@@ -405,13 +405,18 @@ def sdf_loss(field_apply: FieldApply, params, z: jax.Array, points: jax.Array, t
     (DeepSDF's truncation: spend capacity near the surface). Differentiable in params and z.
     """
     up = jnp.array([0.0, 0.0, 1.0])  # the SDF ignores d; a fixed one skips the 3-axis average
-    pred = field_apply(params, points, up, None, z)["sdf_mean"]
-    if pred.shape != true_sdf.shape:
-        raise ValueError(f"sdf_loss: predicted sdf has shape {pred.shape} but true_sdf {true_sdf.shape}; "
+    return sdf_error(field_apply(params, points, up, None, z)["sdf_mean"], true_sdf, clamp)
+
+
+def sdf_error(pred_sdf: jax.Array, true_sdf: jax.Array, clamp: float | None = None) -> jax.Array:
+    """`sdf_loss` on SDF values already predicted (for a caller that reads other heads of the
+    same field pass too)."""
+    if pred_sdf.shape != true_sdf.shape:
+        raise ValueError(f"sdf_loss: predicted sdf has shape {pred_sdf.shape} but true_sdf {true_sdf.shape}; "
                          "points [..., 3] and true_sdf [...] must share leading axes")
     if clamp is not None:
-        pred, true_sdf = jnp.clip(pred, -clamp, clamp), jnp.clip(true_sdf, -clamp, clamp)
-    return jnp.mean((pred - true_sdf) ** 2)
+        pred_sdf, true_sdf = jnp.clip(pred_sdf, -clamp, clamp), jnp.clip(true_sdf, -clamp, clamp)
+    return jnp.mean((pred_sdf - true_sdf) ** 2)
 
 
 def lognormal_terms(log_mean: jax.Array, log_sigma: jax.Array, target: jax.Array,
