@@ -701,7 +701,8 @@ def run_phase(spec: PhaseSpec, learner: Learner, update, sample, evaluator: Eval
     """Train one phase from `learner.step` to `spec.end`; returns the learner and its final eval."""
     ckpt = Checkpointer(run.checkpoints / spec.name)
     relevant = PHASE_METRICS.get(spec.name)
-    t0, first = None, int(learner.step)  # the rate clock starts after the first (compiling) step
+    step = int(learner.step)  # counted on the host from here: reading it back would wait for every update
+    t0, first = None, step  # the rate clock starts after the first (compiling) step
     acc: list[dict] = []
 
     def log_eval(step: int) -> dict:
@@ -713,8 +714,7 @@ def run_phase(spec: PhaseSpec, learner: Learner, update, sample, evaluator: Eval
         return metrics
 
     try:
-        while int(learner.step) < spec.end:
-            step = int(learner.step)
+        while step < spec.end:
             batch = sample(jax.random.fold_in(data_key, global_base + step))
             learner, metrics = update(learner, batch)
             acc.append(metrics)
