@@ -81,6 +81,7 @@ def ppo_throughput(cfg, chunks: int = 3) -> dict:
         state, m = programs.chunk(state)
         jax.block_until_ready(m)
         compile_s = time.time() - t
+        cost = chunk_cost(programs.chunk, state)
         t = time.time()
         for _ in range(chunks):
             state, m = programs.chunk(state)
@@ -90,7 +91,20 @@ def ppo_throughput(cfg, chunks: int = 3) -> dict:
     return {"compile_s": compile_s, "seconds": dt, "env_steps": steps, "env_steps_per_s": steps / dt,
             "num_envs": cfg.ppo.num_envs, "num_seeds": cfg.loop.num_seeds, "epochs_mean": float(jnp.mean(m["ppo/epochs"])),
             "devices": int(programs.mesh.devices.size), "mesh": {k: int(v) for k, v in programs.mesh.shape.items()},
-            "minibatch_split": cfg.ppo.minibatch_split}
+            "minibatch_split": cfg.ppo.minibatch_split,
+            # XLA's own count for one chunk (K updates incl. their rollouts): the ceiling's inputs
+            "chunk_flops": cost.get("flops"), "chunk_bytes_accessed": cost.get("bytes accessed"),
+            "achieved_tflops": (cost.get("flops") or 0.0) * chunks / dt / 1e12}
+
+
+def chunk_cost(chunk_fn, state) -> dict:
+    """FLOPs and bytes of one compiled chunk as XLA counts them ({} where the backend cannot)."""
+    try:
+        cost = chunk_fn.lower(state).compile().cost_analysis()
+    except Exception:  # noqa: BLE001 - an optional figure; some backends do not implement it
+        return {}
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return {k: float(v) for k, v in (cost or {}).items() if k in ("flops", "bytes accessed")}
 
 
 def side_by_side(cfg) -> dict:
