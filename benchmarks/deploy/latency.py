@@ -5,7 +5,7 @@
 1. Export the seed network (the default `NetworkConfig()`: convs 16-32-64, MLP 256-64, at
    120x160, no pooling) untrained, through the export's own conversion and contract checks, and
    its static int8 (QDQ) version calibrated on simulator frames.
-2. Inference latency of one frame, p50/p99, fp32 and int8, `mjxlab_deploy.policy.load_session`
+2. Inference latency of one frame, p50/p99, fp32 and int8, `mjxlab_deploy.onnx_model.load_session`
    with one intra-op thread (the runtime's own settings), in alternating blocks so that changing
    background load hits both alike; once under normal scheduling, once under SCHED_FIFO.
 3. Control-period jitter of the fixed-rate 10 Hz loop: `mjxlab-eyebot --hal fake` (the real
@@ -150,7 +150,7 @@ def inference_latency(models: dict[str, Path], frames: np.ndarray, runs: int, bl
 
     Interleaving makes changing background load hit every model alike; `rewarm` untimed runs
     after each switch keep the other model's eviction of the caches out of the figures."""
-    from mjxlab_deploy.policy import load_session
+    from mjxlab_deploy.onnx_model import load_session
 
     sessions = {name: load_session(path, threads=1) for name, path in models.items()}
     times: dict[str, list[float]] = {name: [] for name in models}
@@ -227,7 +227,7 @@ def main(argv: list[str] | None = None) -> dict:
     doc["loadavg_start"] = loadavg()
     frames = sim_frames(240)
     seed = export_seed_network(workdir, frames)
-    from mjxlab_deploy.policy import load_session
+    from mjxlab_deploy.onnx_model import load_session
 
     onnx_mu = load_session(seed["fp32"]).run(["mu_u"], {"obs": frames[:64]})[0]
     models = {"fp32": seed["fp32"], "int8": seed["int8"]}

@@ -38,7 +38,7 @@ def test_every_module_imports_without_the_training_stack(deploy_env):
     out = subprocess.run([sys.executable, "-c", IMPORT_ALL], env=deploy_env, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout.strip().splitlines()[-1])
-    for needed in ("mjxlab_deploy.policy", "mjxlab_deploy.eyebot.runner", "mjxlab_deploy.hal.fake_eye",
+    for needed in ("mjxlab_deploy.lane_policy", "mjxlab_deploy.eyebot.runner", "mjxlab_deploy.hal.fake_eye",
                    "mjxlab_deploy.hal.sim_eye"):
         assert needed in report["modules"]
     assert report["leaked"] == []

@@ -8,16 +8,10 @@ import pytest
 from onnx import TensorProto
 
 import _lane_onnx as lane
-from mjxlab_deploy.policy import (
-    EVAL,
-    TRAIN,
-    ContractError,
-    LanePolicy,
-    MetadataWarning,
-    gray_to_obs,
-    read_model_header,
-    steering_command,
-)
+from mjxlab_deploy.contract import ContractError
+from mjxlab_deploy.lane_policy import EVAL, TRAIN, LanePolicy, gray_to_obs, steering_command
+from mjxlab_deploy.onnx_header import read_model_header
+from mjxlab_deploy.onnx_model import MetadataWarning
 
 
 @pytest.fixture

@@ -11,17 +11,10 @@ import numpy as np
 import pytest
 
 import _lane_onnx as lane
-from mjxlab_deploy.eyebot.runner import (
-    TELEMETRY_COLUMNS,
-    EyeBotRunner,
-    RunConfig,
-    SignalGuard,
-    execute,
-    is_blocked,
-    load_policy,
-    main,
-    next_slot,
-)
+from mjxlab_deploy.eyebot.loop import EyeBotRunner, RunConfig, is_blocked, load_policy, next_slot
+from mjxlab_deploy.eyebot.runner import main
+from mjxlab_deploy.eyebot.shutdown import SignalGuard, execute
+from mjxlab_deploy.eyebot.telemetry import TELEMETRY_COLUMNS
 from mjxlab_deploy.hal import Platform
 from mjxlab_deploy.hal.fake_eye import KEY1, KEY2, KEY3, KEY4, NOKEY, FakeClock, FakeEye, synthetic_frame
 
@@ -302,7 +295,7 @@ def test_model_switching_cycles_the_folder(tmp_path):
 
 
 def test_cli_discovers_the_folder_and_starts_at_the_given_model(tmp_path, capsys):
-    from mjxlab_deploy.eyebot.runner import discover_models
+    from mjxlab_deploy.eyebot.loop import discover_models
 
     folder = tmp_path / "m"
     paths = [lane.lane_model(folder / f"{n}.onnx") for n in ("x", "y", "z")]

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 import _lane_onnx as lane
-from mjxlab_deploy.eyebot.runner import EyeBotRunner, RunConfig, main
+from mjxlab_deploy.eyebot.loop import EyeBotRunner, RunConfig
+from mjxlab_deploy.eyebot.runner import main
 from mjxlab_deploy.hal.sim_eye import SimEye, make_sim_platform
 
 
@@ -123,3 +124,23 @@ def test_cli_sim_end_to_end(model, tmp_path, monkeypatch, capsys):
     assert len(summary["episodes"]) == len(sim.spawns)  # default budget: the spawn catalogue
     assert summary["mean_progress"] == 1.0 and summary["mode"] == "eval"
     assert "mean progress 1.0000" in capsys.readouterr().err
+
+
+def test_cli_sim_option_is_the_arm_clients_flag_and_the_old_spelling_still_works(model, tmp_path, monkeypatch, capsys):
+    made = []
+
+    class Recorder(StandInSim):
+        @classmethod
+        def from_track_file(cls, path, seed=0, **settings):
+            made.append(settings)
+            return super().from_track_file(path, seed, **settings)
+
+    monkeypatch.setitem(sys.modules, "mjxlab_deploy.lanesim", types.SimpleNamespace(LaneSim=Recorder))
+    track = tmp_path / "track.yaml"
+    track.write_text("stand-in")
+    argv = ["--sim", str(track), "--onnx", str(model), "--episodes", "1"]
+    assert main([*argv, "--sim-option", "latency_ms=30", "--sim-opt", "noise=low"]) == 0
+    assert made == [{"latency_ms": 30, "noise": "low"}]
+    assert main([*argv, "--sim-option", "latency_ms"]) == 2  # not KEY=VALUE: refused before the HAL starts
+    assert "--sim-option must be KEY=VALUE with KEY a Python identifier, got 'latency_ms'" in capsys.readouterr().err
+    assert len(made) == 1

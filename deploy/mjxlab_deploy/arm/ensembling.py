@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import GRIPPER_INDEX, NUM_JOINTS
+
 LATEST = "latest"
 HYSTERESIS = "hysteresis"
 
@@ -97,9 +99,9 @@ class TemporalEnsembler:
     def __init__(
         self,
         chunk_size: int,
-        action_dim: int = 5,
+        action_dim: int = NUM_JOINTS,
         k: float = 0.01,
-        gripper_index: int | None = 4,
+        gripper_index: int | None = GRIPPER_INDEX,
         gripper: GripperRule = GripperRule(),
     ) -> None:
         if chunk_size < 1 or action_dim < 1:

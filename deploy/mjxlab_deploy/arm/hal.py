@@ -21,7 +21,8 @@ from typing import Any, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-NUM_JOINTS = 5
+from . import NUM_JOINTS
+
 SG90_LIMITS_DEG = np.array([[0.0, 180.0]] * NUM_JOINTS)
 DEFAULT_HOME_DEG = np.array([90.0] * NUM_JOINTS)
 

@@ -12,7 +12,7 @@ The contract (what ``mjxlab export`` writes for the arm):
 
 The model is checked against all of this at load time, so a wrong file fails before any
 servo moves, with an error that names what is wrong. Self-contained on purpose (the generic
-runner in ``mjxlab_deploy.policy`` is being written beside it; they merge later).
+runner ``mjxlab_deploy.onnx_model`` was written beside it; they merge later).
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-NUM_JOINTS = 5
+from . import NUM_JOINTS
+
 REQUIRED_PROPS = ("chunk_size", "image_height", "image_width", "joint_limits_deg", "control_hz")
 # A Pi camera v1 full frame; a JPEG claiming more pixels is refused before it is decoded.
 MAX_IMAGE_PIXELS = 2592 * 1944
@@ -169,8 +170,12 @@ def decode_jpeg(
         rgb = im.convert("RGB")
     if rgb.size != (width, height):
         rgb = rgb.resize((width, height), Image.BILINEAR)
-    arr = np.asarray(rgb, dtype=np.float32) * (1.0 / 255.0)
-    return np.ascontiguousarray(arr.transpose(2, 0, 1))
+    # One float buffer, written once in [3, H, W] order: converting, scaling and transposing in
+    # three steps allocated three, and in a server thread beside onnxruntime's int8 kernels those
+    # fresh pages doubled the decode time (4 -> 8-12 ms at 480x640). Same values, bit for bit.
+    out = np.empty((3, height, width), np.float32)
+    np.multiply(np.asarray(rgb).transpose(2, 0, 1), np.float32(1.0 / 255.0), out=out)
+    return out
 
 
 class ArmPolicy:
@@ -192,6 +197,9 @@ class ArmPolicy:
         if threads:
             opts.intra_op_num_threads = threads
             opts.inter_op_num_threads = 1
+        # Idle intra-op threads spin by default, taking the cores that the client, the camera or
+        # another job need: on 2 shared cores that made 2 threads slower than 1.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self.session = ort.InferenceSession(str(path), sess_options=opts, providers=list(providers))
         except Exception as e:  # onnxruntime raises its own exception types

@@ -17,52 +17,30 @@ gave up) or ``error`` (the server answered with an error: held like ``hold``).
 
 from __future__ import annotations
 
-import csv
 import math
 import sys
 from pathlib import Path
-from typing import IO, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
+
+from .. import telemetry
+from ..telemetry import read_rows
+from . import NUM_JOINTS
 
 STAGES = (
     "capture_ms", "encode_ms", "send_ms", "transfer_ms", "decode_ms", "inference_ms",
     "ensemble_ms", "reply_ms", "actuation_ms", "total_ms",
 )
-COMMANDS = tuple(f"cmd_{i}" for i in range(5))
+COMMANDS = tuple(f"cmd_{i}" for i in range(NUM_JOINTS))
 COLUMNS = ("frame_id", "wall_time", "status", *STAGES, *COMMANDS)
 
 
-class TelemetryWriter:
-    """Appends rows and flushes each one, so a crash or a pulled plug keeps the data."""
+class TelemetryWriter(telemetry.TelemetryWriter):
+    """The shared per-cycle writer (``mjxlab_deploy.telemetry``) with the arm's ``COLUMNS``."""
 
     def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file: IO[str] = open(self.path, "w", newline="")
-        self._writer = csv.DictWriter(self._file, fieldnames=COLUMNS, extrasaction="ignore")
-        self._writer.writeheader()
-        self.rows = 0
-
-    def write(self, row: Mapping[str, object]) -> None:
-        clean = {k: (f"{v:.3f}" if isinstance(v, float) else v) for k, v in row.items()}
-        self._writer.writerow({k: clean.get(k, "") for k in COLUMNS})
-        self._file.flush()
-        self.rows += 1
-
-    def close(self) -> None:
-        self._file.close()
-
-    def __enter__(self) -> "TelemetryWriter":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-def read_rows(path: str | Path) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+        super().__init__(path, COLUMNS)
 
 
 def summarize(rows: Sequence[Mapping[str, str]], status: str | None = "ok") -> dict[str, dict[str, float]]:

@@ -16,12 +16,13 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 from mjxlab_deploy.hal import Platform, RealClock
+from mjxlab_deploy.lanesim.camera import FRAME_HEIGHT, FRAME_WIDTH
 
 # RoBIOS constants (values as in eyebot.h; the runner only compares them with themselves).
 NOKEY, KEY1, KEY2, KEY3, KEY4, ANYKEY = 0, 1, 2, 4, 8, 0xFF
 PSD_FRONT, PSD_LEFT, PSD_RIGHT = 1, 2, 3
 QQVGA, QVGA, VGA = 0, 1, 2
-CAMWIDTH, CAMHEIGHT = 160, 120
+CAMWIDTH, CAMHEIGHT = FRAME_WIDTH, FRAME_HEIGHT
 PSD_CLEAR_MM = 1000
 
 

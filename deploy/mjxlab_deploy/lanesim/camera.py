@@ -17,11 +17,15 @@ import numpy as np
 
 from .raster import FloorTexture
 
+# The EyeBot camera at QQVGA: the gray frame the robot captures, the simulator renders and
+# every lane policy takes (contract lane-v1).
+FRAME_HEIGHT, FRAME_WIDTH = 120, 160
+
 
 @dataclass(frozen=True)
 class CameraSpec:
-    width: int = 160
-    height: int = 120
+    width: int = FRAME_WIDTH
+    height: int = FRAME_HEIGHT
     hfov_deg: float = 120.0
     mount_height_mm: float = 110.0
     mount_forward_mm: float = 60.0  # ahead of the axle midpoint

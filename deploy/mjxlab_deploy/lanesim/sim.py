@@ -15,12 +15,12 @@ import numpy as np
 from . import rules
 from .camera import CameraSpec
 from .kinematics import integrate, wheel_speeds
-from .world import CONTROL_PERIOD_MS, DomainRandomization, LaneWorld, episode_params, motor_model
+from .world import CONTROL_PERIOD_MS, STEERING_LIMIT_DEG, DomainRandomization, LaneWorld, episode_params, motor_model
 
 
 class LaneSim:
     def __init__(self, world: LaneWorld, seed: int = 0, randomization: DomainRandomization | None = None,
-                 max_steps: int = rules.EVAL_MAX_STEPS, steer_limit_deg: float = 90.0, obstacles=()):
+                 max_steps: int = rules.EVAL_MAX_STEPS, steer_limit_deg: float = STEERING_LIMIT_DEG, obstacles=()):
         self.world = world
         self.rng = np.random.default_rng(seed)
         self.randomization = randomization or DomainRandomization()

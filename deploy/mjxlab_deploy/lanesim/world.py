@@ -16,8 +16,11 @@ from .raster import rasterize
 from .rules import LaneGeometry
 from .track import Track
 
+# Seed 004's robot settings: what training drives with, and what a deployed model that lacks
+# the metadata is assumed to have been trained with.
 FORWARD_SPEED_MM_S = 150.0
 CONTROL_PERIOD_MS = 100.0
+STEERING_LIMIT_DEG = 90.0
 
 
 @dataclass(frozen=True)
