@@ -30,6 +30,6 @@ eval:
   seeds: 1
   randomization: false
   max_steps: 1500
-  video_steps: 200
+  video_steps: 0  # the rollout GIF: the whole episode
 export:
   on_finish: true

@@ -1,6 +1,6 @@
 """Export an ACT arm policy to ONNX (the arm contract of `mjxlab_deploy.arm`) and prove it is the same policy.
 
-    mjxlab export RUN_DIR --out act.onnx [--opset 17]
+    mjxlab export RUN_DIR --out act.onnx [--opset 17] [--checkpoint last|STEP]
 
 The exported function is the deployable `predict_chunk` with z = 0:
 
@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -36,15 +37,29 @@ import onnx
 
 from mjxlab import config as config_lib
 from mjxlab.bc.act import ACT, IMAGENET_MEAN, IMAGENET_STD, ACTConfig, Normalizer, param_count, predict_chunk
+from mjxlab.jobs import option
 from mjxlab.run.rundir import RunDir
+from mjxlab.tasks.arm import demos as demos_lib
+from mjxlab.tasks.arm import job
+from mjxlab.tasks.arm.arm import HOME_DEG, LIMITS_DEG
 from mjxlab_deploy.arm import JOINT_NAMES, NUM_JOINTS
-from mjxlab_deploy.policy import Contract, ContractError, TensorSpec, check_probe
+from mjxlab_deploy.contract import Contract, ContractError, TensorSpec
+from mjxlab_deploy.onnx_model import check_probe
 
 from .contract import add_metadata, check_model, source_commit
 
 CONTRACT_NAME = "arm-act-v1"
 PREPROCESSING_RGB_U8 = "rgb_u8_div255_nchw_bilinear_resize"
 PARITY_TOLERANCE_DEG = 1e-4
+
+
+@dataclass(frozen=True)
+class ExportRequest:
+    """`mjxlab export RUN` of an act_arm run: fp32 ONNX (arm contract) + its parity report."""
+
+    out: str = option(help="the .onnx file to write (its .parity.json goes beside it)")
+    opset: int = option(17, "ONNX opset")
+    checkpoint: str = option("last", "last or a step number")
 
 
 def arm_contract(cfg: ACTConfig) -> Contract:
@@ -71,8 +86,6 @@ def policy_function(model: ACT, variables: dict, norm: Normalizer) -> Callable[[
 
 def metadata(cfg: Any, norm: Normalizer, params: int) -> dict[str, str]:
     """The props `policy_runner.parse_spec` requires, plus what a reader needs to trust the file."""
-    from mjxlab.tasks.arm.arm import HOME_DEG, LIMITS_DEG
-
     m = cfg.model
     folded = {k: np.asarray(getattr(norm, k)).round(6).tolist() for k in ("state_mean", "state_std", "action_mean", "action_std")}
     return {
@@ -130,9 +143,6 @@ def recorded_observations(run: RunDir, cfg: Any, count: int) -> tuple[np.ndarray
     """Up to `count` (image [3, H, W] in [0, 1], state [5] deg) pairs from the run's demonstrations:
     `<run>/episodes` when training wrote them (decoded with the Pi's `decode_jpeg`), otherwise the
     same scripted demos regenerated from the config (deterministic in `demos.seed`)."""
-    from mjxlab.tasks.arm import demos as demos_lib
-    from mjxlab.tasks.arm import job
-
     m = cfg.model
     if (run.path / "episodes").exists():
         data = demos_lib.read_episodes(run.path / "episodes", m.image_height, m.image_width)
@@ -211,13 +221,13 @@ def _latency(session, images: np.ndarray, states: np.ndarray, repeats: int = 20)
     return {"p50_ms": float(np.percentile(times, 50)), "p99_ms": float(np.percentile(times, 99)), "runs": repeats}
 
 
-def export_run(run: RunDir, out: Path, opset: int = 17, quantize: str | None = None, checkpoint: int | None = None,
-               parity_observations: int = 256) -> dict:
-    """`mjxlab export RUN_DIR`: the run's (latest or given) checkpoint."""
-    from mjxlab.tasks.arm import job
-
-    if quantize is not None:
-        raise ValueError(f"--quantize {quantize}: the ACT arm exporter writes fp32 only (drop --quantize)")
+def export_run(run: RunDir, out: Path, opset: int = 17, checkpoint: str | int | None = "last", parity_observations: int = 256) -> dict:
+    """The run's checkpoint (last | STEP) to `out`, parity-checked on its recorded frames."""
     cfg, model, variables, norm = job.load_policy(run, checkpoint=checkpoint)
     images, states = recorded_observations(run, cfg, parity_observations)
     return export_policy(cfg, model, variables, norm, out, images, states, opset=opset)
+
+
+def export(run: RunDir, request: ExportRequest) -> dict:
+    """`mjxlab export RUN --out FILE`."""
+    return export_run(run, Path(request.out), opset=request.opset, checkpoint=request.checkpoint)

@@ -4,7 +4,7 @@ In this order, each failure a `ContractError` that names what broke: the graph's
 against the lane-v1 contract (names, dtypes, shapes, dynamic batch; the very `check_signature`
 the robot runs), the requested opset, whether the installed onnxruntime can run that opset,
 and `onnx.checker`. After the file is written, `mjxlab.export.lane` loads it with
-`mjxlab_deploy.policy.LanePolicy`, exactly as the robot will (session, probe run, metadata).
+`mjxlab_deploy.lane_policy.LanePolicy`, exactly as the robot will (session, probe run, metadata).
 Also what every exported model carries whatever its contract: metadata props and the commit.
 """
 
@@ -17,7 +17,9 @@ import onnx
 from onnx import helper
 
 from mjxlab.run import provenance
-from mjxlab_deploy.policy import LANE_CONTRACT, Contract, ContractError, ModelHeader, TensorInfo, check_signature, runtime_failure
+from mjxlab_deploy.contract import Contract, ContractError, ModelHeader, TensorInfo, check_signature
+from mjxlab_deploy.lane_policy import LANE_CONTRACT
+from mjxlab_deploy.onnx_model import runtime_failure
 
 
 def _dtype_name(elem_type: int) -> str:
@@ -38,7 +40,7 @@ def _tensor_info(value: onnx.ValueInfoProto) -> TensorInfo:
 
 
 def header_of(model: onnx.ModelProto) -> ModelHeader:
-    """What `mjxlab_deploy.policy.read_model_header` would read from the saved file."""
+    """What `mjxlab_deploy.onnx_header.read_model_header` would read from the saved file."""
     opsets = {(o.domain or "ai.onnx"): o.version for o in model.opset_import}
     return ModelHeader(model.ir_version, opsets, tuple(map(_tensor_info, model.graph.input)),
                        tuple(map(_tensor_info, model.graph.output)))
@@ -75,6 +77,25 @@ def check_model(model: onnx.ModelProto, opset: int, contract: Contract = LANE_CO
         onnx.checker.check_model(model, full_check=True)
     except (onnx.checker.ValidationError, onnx.shape_inference.InferenceError) as err:
         raise ContractError(f"exported model fails onnx.checker: {str(err).splitlines()[0]}") from None
+
+
+def ir_to_proto(model) -> onnx.ModelProto:
+    """An `onnx_ir.Model` from jax2onnx (`return_mode="ir"`) as a ModelProto, every value typed.
+
+    jax2onnx builds the target shape of a reshape that keeps the dynamic batch dimension from
+    Unsqueeze/Concat helpers whose outputs it leaves without a type (their shape is set), and
+    onnx_ir then logs "The value type for shape [1] is not known" for each while serialising. Such
+    a helper has the type of its inputs (int64 shape elements): giving it that type here removes
+    the cause of the warning, and the serialised graph is otherwise the same.
+    """
+    import onnx_ir as ir
+
+    for node in ir.traversal.RecursiveGraphIterator(model.graph):
+        typed = [v.type for v in node.inputs if v is not None and v.type is not None]
+        for value in node.outputs:
+            if value.type is None and value.shape is not None and typed:
+                value.type = typed[0]
+    return ir.to_proto(model)
 
 
 def source_commit() -> str:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -27,22 +27,35 @@ import numpy as np
 import onnx
 
 from mjxlab import config as config_lib
-from mjxlab.rl.ppo import normalize_obs
+from mjxlab.jobs import option
 from mjxlab.run.rundir import RunDir
+from mjxlab.tasks.lane_keeping import job as lane_job
+from mjxlab.tasks.lane_keeping.env import make_env, resolve_track
+from mjxlab_deploy.lanesim import rules
+from mjxlab_deploy.lanesim.camera import FRAME_HEIGHT, FRAME_WIDTH
 from mjxlab_deploy.lanesim import LaneSim
 from mjxlab_deploy.lanesim.world import CONTROL_PERIOD_MS
-from mjxlab_deploy.policy import PREPROCESSING_GRAY_U8, ContractError, LanePolicy, gray_to_obs, steering_command
+from mjxlab_deploy.contract import ContractError
+from mjxlab_deploy.lane_policy import PREPROCESSING_GRAY_U8, LanePolicy, gray_to_obs, steering_command
 
-from .contract import add_metadata, check_model, source_commit
+from .contract import add_metadata, check_model, ir_to_proto, source_commit
 
-HEIGHT, WIDTH = 120, 160
+HEIGHT, WIDTH = FRAME_HEIGHT, FRAME_WIDTH  # the lane-v1 contract's frame
+
+
+@dataclass(frozen=True)
+class ExportRequest:
+    """`mjxlab export RUN` of a lane_keeping run: ONNX (EyeBot contract lane-v1) + its parity report."""
+
+    out: str = option(help="the .onnx file to write (its .parity.json goes beside it)")
+    opset: int = option(17, "ONNX opset (edge runtimes lag: 17 by default)")
+    quantize: str = option("", "int8: also a static int8 model, kept if it steers like fp32")
+    checkpoint: str = option("last", "last, best or a step number")
 
 
 def policy_function(cfg, params, obs_stats):
     """obs [N,1,120,160] -> (mu_u, std_u, value) [N,1], with pooling and normalisation inside."""
-    from mjxlab.tasks.lane_keeping.job import build_network
-
-    network = build_network(cfg)
+    head = lane_job.policy_head(cfg)
     cam = cfg.env.camera
     if HEIGHT % cam.height or WIDTH % cam.width or HEIGHT // cam.height != WIDTH // cam.width:
         raise ContractError(f"the policy was trained on {cam.height}x{cam.width} frames; the contract is {HEIGHT}x{WIDTH}, which must be an integer multiple")
@@ -53,8 +66,8 @@ def policy_function(cfg, params, obs_stats):
         if factor > 1:
             n = x.shape[0]
             x = x.reshape(n, 1, cam.height, factor, cam.width, factor).mean(axis=(3, 5))
-        mu, log_std, value = network.apply(params, normalize_obs(x, obs_stats, cfg.ppo.normalize_observations))
-        return mu[:, None], jnp.exp(log_std)[:, None], value[:, None]
+        mu, log_std, value = head.distribution(params, obs_stats, x)
+        return mu, jnp.exp(log_std), value[:, None]
 
     return fn
 
@@ -63,7 +76,7 @@ def metadata(cfg, obs_stats) -> dict[str, str]:
     norm = {"mean": float(obs_stats.mean), "std": float(obs_stats.std)} if cfg.ppo.normalize_observations else None
     return {
         "contract": "lane-v1",
-        "steering_limit_deg": str(cfg.ppo.limit_end_deg),
+        "steering_limit_deg": str(cfg.env.steer_limit_end_deg),
         "forward_speed_mm_s": str(cfg.env.forward_speed_mm_s),
         "control_period_ms": str(cfg.env.control_period_ms),
         "preprocessing": PREPROCESSING_GRAY_U8,
@@ -79,8 +92,9 @@ def metadata(cfg, obs_stats) -> dict[str, str]:
 def convert(fn, opset: int) -> onnx.ModelProto:
     from jax2onnx import to_onnx
 
-    return to_onnx(fn, inputs=[("N", 1, HEIGHT, WIDTH)], opset=opset, model_name="mjxlab_lane_policy",
-                   input_names=["obs"], output_names=["mu_u", "std_u", "value"])
+    model = to_onnx(fn, inputs=[("N", 1, HEIGHT, WIDTH)], opset=opset, model_name="mjxlab_lane_policy",
+                    input_names=["obs"], output_names=["mu_u", "std_u", "value"], return_mode="ir")
+    return ir_to_proto(model)
 
 
 # ----------------------------------------------------------------------------- recordings
@@ -88,20 +102,17 @@ def convert(fn, opset: int) -> onnx.ModelProto:
 
 def record_observations(cfg, fn, count: int, seed: int = 0) -> np.ndarray:
     """>= `count` camera frames from real closed-loop rollouts of the JAX policy (full resolution)."""
-    from mjxlab.tasks.lane_keeping.env import LaneKeepingEnv
-
     env_cfg = replace(cfg.env, camera=replace(cfg.env.camera, width=WIDTH, height=HEIGHT))
-    env = LaneKeepingEnv(env_cfg, max_steps=1500)
+    env = make_env(env_cfg, max_steps=rules.EVAL_MAX_STEPS)
     spawns = jnp.arange(env.num_spawns)
     steps = int(math.ceil(count / env.num_spawns))
 
     def rollout(rng):
         state = jax.vmap(env.reset_at)(jax.random.split(rng, env.num_spawns), spawns)
-        state = state.replace(info={**state.info, "steer_limit_deg": jnp.full(env.num_spawns, cfg.ppo.limit_end_deg)})
 
         def body(s, _):
             mu, _, _ = fn(s.obs)
-            s2 = jax.vmap(env.step)(s, jnp.tanh(mu))
+            s2 = jax.vmap(env.step)(s, jnp.tanh(mu))  # at the env's final steering limit
             return s2, s.obs
 
         return jax.lax.scan(body, state, None, steps)[1]
@@ -116,8 +127,6 @@ def drive_sim(steer, track: str, limit_deg: float, max_steps: int, speed_mm_s: f
     `steer(frame_u8 [120,160]) -> int` deg/s. One control period per step, as the robot runner's
     fixed-rate loop runs in sim time, with the step budget of `mjxlab eval` (`eval.max_steps`).
     """
-    from mjxlab.tasks.lane_keeping.env import resolve_track
-
     sim = LaneSim.from_track_file(resolve_track(track), max_steps=max_steps, steer_limit_deg=limit_deg)
     progress = []
     for spawn in range(len(sim.spawns)):
@@ -192,15 +201,28 @@ def _mu(run, frames: np.ndarray, batch: int = 256) -> np.ndarray:
 # ----------------------------------------------------------------------------- entry point
 
 
-def export_run(run: RunDir, out: Path, opset: int = 17, quantize: str | None = None, checkpoint: int | None = None,
+def export_run(run: RunDir, out: Path, opset: int = 17, quantize: str | None = None, checkpoint: str | int | None = "last",
                parity_observations: int = 1000, closed_loop: bool = True) -> dict:
-    """`mjxlab export RUN_DIR`: the run's (latest or given) checkpoint, seed 0."""
-    from mjxlab.tasks.lane_keeping.job import restore_policy
-
+    """The run's checkpoint (last | best | STEP), seed 0, to `out`, with its parity report."""
     cfg = run.load_config()
-    params, obs_stats = restore_policy(run, cfg, checkpoint=checkpoint)
+    params, obs_stats = lane_job.restore_policy(run, cfg, checkpoint=checkpoint)
+    step = lane_job.checkpoint_meta(run, "last" if checkpoint is None else str(checkpoint)).get("env_steps")
+    at = f" (env_steps {step:,})" if isinstance(step, int) else ""
+    print(f"exporting checkpoint {checkpoint or 'last'}{at}, seed 0, to {out} (ONNX opset {opset}) ...", flush=True)
     return export_policy(cfg, params, obs_stats, out, opset=opset, quantize=quantize,
                          parity_observations=parity_observations, closed_loop=closed_loop)
+
+
+def export(run: RunDir, request: ExportRequest) -> dict:
+    """`mjxlab export RUN --out FILE`."""
+    return export_run(run, Path(request.out), opset=request.opset, quantize=request.quantize or None, checkpoint=request.checkpoint)
+
+
+def on_finish(run: RunDir, cfg: Any) -> dict | None:
+    """The export `mjxlab train` makes at the end when `export.on_finish`: export/policy.onnx."""
+    if not cfg.export.on_finish:
+        return None
+    return export_run(run, out=run.export / "policy.onnx", opset=cfg.export.opset, parity_observations=cfg.export.parity_observations)
 
 
 def export_policy(cfg, params, obs_stats, out: Path, opset: int = 17, quantize: str | None = None,
@@ -213,7 +235,10 @@ def export_policy(cfg, params, obs_stats, out: Path, opset: int = 17, quantize: 
     fn = policy_function(cfg, params, obs_stats)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    started = time.time()
+    say = lambda text: print(f"  {text} [{time.time() - started:.0f} s]", flush=True)  # noqa: E731
     policy = write_checked(add_metadata(convert(fn, opset), metadata(cfg, obs_stats)), out, opset)
+    say(f"converted; contract lane-v1 checked and loaded as the robot loads it: {out}")
     session = policy.session  # the robot runtime's own session (one thread, CPU)
 
     jit_fn = jax.jit(fn)
@@ -222,6 +247,8 @@ def export_policy(cfg, params, obs_stats, out: Path, opset: int = 17, quantize: 
     onnx_mu = _mu(lambda x: session.run(["mu_u"], {"obs": x})[0], frames)
     limit = policy.steering_limit_deg
     max_diff = float(np.max(np.abs(jax_mu - onnx_mu)))
+    say(f"parity on {len(frames)} frames recorded from closed-loop rollouts: max |mu_u JAX - ONNX| {max_diff:.1e} "
+        f"({'ok' if max_diff <= 1e-5 else 'NOT ok'}, <= 1e-5)")
     report: dict[str, Any] = {
         "model": str(out),
         "opset": opset,
@@ -240,6 +267,8 @@ def export_policy(cfg, params, obs_stats, out: Path, opset: int = 17, quantize: 
         jax_cl = _progress_summary(drive(lambda f: steering_command(float(jit_fn(gray_to_obs(f))[0][0, 0]), limit)[0]))
         onnx_cl = _progress_summary(drive(lambda f: policy.act(policy.preprocess(f)).steer_cmd))
         diff = abs(jax_cl["progress_mean"] - onnx_cl["progress_mean"])
+        say(f"closed loop in the robot-side simulator from {len(jax_cl['progress'])} spawns: mean progress JAX "
+            f"{jax_cl['progress_mean']:.3f}, ONNX {onnx_cl['progress_mean']:.3f} ({'ok' if diff <= 0.02 else 'NOT ok'}, within 0.02)")
         report["closed_loop"] = {
             "track": str(cfg.env.track), "spawns": len(jax_cl["progress"]), "max_steps": max_steps,
             "jax_progress": jax_cl["progress"], "onnx_progress": onnx_cl["progress"],
@@ -268,5 +297,10 @@ def export_policy(cfg, params, obs_stats, out: Path, opset: int = 17, quantize: 
             q_path.replace(rejected)
             int8["model"] = str(rejected)
         report["int8"] = int8
-    out.with_suffix(".parity.json").write_text(json.dumps(report, indent=1))
+        say(f"int8: p99 steering diff {int8['p99_abs_diff_steering_deg']:.2f} deg, {int8['latency_gain']:.2f}x faster; "
+            + ("kept" if int8["keep"] else "rejected (steers unlike fp32)") + f": {int8['model']}")
+    parity = out.with_suffix(".parity.json")
+    report["files"] = [str(out), str(parity)] + ([report["int8"]["model"]] if "int8" in report else [])
+    parity.write_text(json.dumps(report, indent=1))
+    say(f"parity report: {parity}")
     return report

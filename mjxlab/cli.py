@@ -1,19 +1,23 @@
 """`mjxlab` command line: train, eval, export, sweep, bench, experiment.
 
-    mjxlab train configs/lane_keeping_quick.yaml [key=value ...]
+    mjxlab configs                                      the configs that ship, one line each
+    mjxlab train configs/lane_keeping_quick.yaml [key=value ...] [--show]
     mjxlab train --resume runs/lane_keeping_quick-20261214-120000
-    mjxlab eval RUN_DIR [--track FILE] [--seeds N]
-    mjxlab export RUN_DIR --out policy.onnx [--opset 17] [--quantize int8]
+    mjxlab eval RUN_OR_CKPT [the job's options]        (`mjxlab eval RUN --help` lists them)
+    mjxlab export RUN_OR_CKPT --out FILE [the exporter's options, e.g. --opset 17 --quantize int8]
     mjxlab sweep configs/lane_keeping.yaml --seeds 0-4 [key=value ...] [--launcher local|slurm|submitit-local]
     mjxlab sweep --summarise RUN_DIRS_OR_FOLDERS ...
     mjxlab bench NAME [args]
     mjxlab experiment NAME [CONFIG] [key=value ...]
-    mjxlab query [--scene-seed S] QUESTION [ARGS ...]   (e.g. `mjxlab query --scene-seed 3 grasp_band 0`)
+    mjxlab COMMAND [args]     a command a task registers (registry.COMMANDS), e.g.
+                              `mjxlab query --scene-seed 3 grasp_band 0`
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import sys
 import time
@@ -53,47 +57,230 @@ def parse_seeds(text: str, consecutive: bool = True) -> list[int]:
     return seeds
 
 
+def import_mjx_quietly() -> None:
+    """Import MuJoCo MJX without its "Failed to import warp" lines.
+
+    `mujoco.mjx` prints them on import when the optional NVIDIA Warp backend (`warp-lang`) is not
+    installed; mjxlab runs MJX's JAX backend, which needs no Warp, so the lines say nothing to a
+    user. Anything else MJX prints on import still shows.
+    """
+    captured = io.StringIO()
+    with contextlib.redirect_stdout(captured):
+        import mujoco.mjx  # noqa: F401
+    rest = [line for line in captured.getvalue().splitlines() if not line.startswith(("Failed to import warp", "Failed to import mujoco_warp"))]
+    if rest:
+        print("\n".join(rest))
+
+
 def cmd_train(args: argparse.Namespace) -> int:
-    from mjxlab import parallel
+    if getattr(args, "show", False):
+        return _show_config(args)
+    import_mjx_quietly()
+    from mjxlab import jobs, parallel
     from mjxlab.run.rundir import RunDir
 
-    parallel.initialize_distributed()  # several hosts, when the environment says so (docs/multi_gpu.md)
+    started = time.time()
     if args.resume:
-        run = RunDir.open(args.resume)
-        cfg = run.load_config()
         if args.items:
             raise config_lib.ConfigError("--resume takes no config or overrides: a run resumes with the config it was started with")
-    else:
-        path, overrides = _split_config_and_overrides(args.items)
-        if path is None:
-            raise config_lib.ConfigError("give a config file, e.g. `mjxlab train configs/lane_keeping_quick.yaml`")
-        cfg = config_lib.load_config(path, overrides)
-        if args.seeds:
-            seeds = parse_seeds(args.seeds)
-            cfg = config_lib.build(type(cfg), config_lib.to_dict(cfg), [f"loop.seed={seeds[0]}", f"loop.num_seeds={len(seeds)}"])
-        created = RunDir.create(args.runs, args.name or Path(path).stem, cfg) if parallel.is_primary() else None
-        run = RunDir.open(parallel.agree_on_path(created.path if created else None))
+        run = RunDir.open(args.resume)
+        print(f"run directory: {run.path} (resuming with its config.yaml)")
+        summary = jobs.resume(args.resume)
+        print(final_report(summary, run, time.time() - started))
+        return 0
+    parallel.initialize_distributed()  # several hosts, when the environment says so (docs/multi_gpu.md)
+    path, overrides = _split_config_and_overrides(args.items)
+    if path is None:
+        raise config_lib.ConfigError("give a config file, e.g. `mjxlab train configs/lane_keeping_quick.yaml` (`mjxlab configs` lists them)")
+    cfg = _load_train_config(path, overrides, args.seeds)
+    created = RunDir.create(args.runs, args.name or Path(path).stem, cfg) if parallel.is_primary() else None
+    run = RunDir.open(parallel.agree_on_path(created.path if created else None))
+    print(f"config: {path}" + (f" with {' '.join(overrides)}" if overrides else "") + f" (task {cfg.task}); "
+          f"resolved: {run.path / 'config.yaml'}")
     print(f"run directory: {run.path}")
-    job = registry.job(cfg.task)
-    summary = job.train(cfg, run, resume=bool(args.resume))
-    print(json.dumps(_headline(summary), indent=1, default=str))
+    summary = jobs.train(cfg, run)
+    print(final_report(summary, run, time.time() - started))
     return 0
 
 
-def _headline(summary: dict) -> dict:
-    return {k: v for k, v in summary.items() if not isinstance(v, (list, dict))} | (
-        {"final_eval": {k: v for k, v in summary["final_eval"].items() if not isinstance(v, list)}} if "final_eval" in summary else {}
-    )
+def _load_train_config(path: str, overrides: list[str], seeds_text: str | None):
+    cfg = config_lib.load_config(path, overrides)
+    if seeds_text:
+        seeds = parse_seeds(seeds_text)
+        cfg = config_lib.build(type(cfg), config_lib.to_dict(cfg), [f"loop.seed={seeds[0]}", f"loop.num_seeds={len(seeds)}"])
+    return cfg
+
+
+def _show_config(args: argparse.Namespace) -> int:
+    """`mjxlab train CONFIG [overrides] --show`: the resolved config (every key, defaults included), no training."""
+    if args.resume:
+        raise config_lib.ConfigError(f"--show takes a config file, not --resume; the config of a run is {Path(args.resume) / 'config.yaml'}")
+    path, overrides = _split_config_and_overrides(args.items)
+    if path is None:
+        raise config_lib.ConfigError("--show needs a config file, e.g. `mjxlab train configs/lane_keeping_quick.yaml --show`")
+    cfg = _load_train_config(path, overrides, args.seeds)
+    print(f"# {path}" + (f" with {' '.join(overrides)}" if overrides else "") + ", resolved: every key below can be "
+          "overridden as key=value (e.g. ppo.num_envs=128)")
+    print(config_lib.to_yaml(cfg), end="")
+    return 0
+
+
+def _minutes(seconds: float) -> str:
+    return f"{int(seconds // 60)}:{int(seconds % 60):02d}"
+
+
+def _eval_line(result: dict) -> str:
+    if "headline" in result:
+        return result["headline"]
+    scalars = [f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in result.items()
+               if isinstance(v, (int, float, str)) and not isinstance(v, bool) and k not in ("checkpoint", "eval_dir", "video")]
+    return ", ".join(scalars[:8]) + (", ..." if len(scalars) > 8 else "")
+
+
+def final_report(summary: dict, run, wall_s: float) -> str:
+    """What a finished `mjxlab train` prints: the evaluations that matter and the files to open
+    (the whole summary is in summary.json)."""
+    unit = next((k for k in ("env_steps", "optimizer_steps", "samples") if isinstance(summary.get(k), int)), None)
+    head = f"done in {_minutes(wall_s)}"
+    if unit:
+        head += f": {summary[unit]:,} {unit}"
+    if "train_wall_clock_s" in summary:
+        head += f", training {_minutes(summary['train_wall_clock_s'])}"
+    if "stopped_at_time_limit_s" in summary:
+        head += f" (stopped at the time limit of {summary['stopped_at_time_limit_s']:.0f} s)"
+    lines = [head]
+    for key, name in (("final_eval", "last"), ("final_eval_best", "best")):
+        result = summary.get(key)
+        if not isinstance(result, dict):
+            continue
+        if result.get("same_as_last"):
+            lines.append(f"  best checkpoint: the last one")
+            continue
+        at = f" ({unit} {result['env_steps']:,})" if unit and isinstance(result.get("env_steps"), int) else ""
+        lines.append(f"  {name} checkpoint{at}: {_eval_line(result)}")
+    lines.append("files:")
+    lines += [f"  {label:<16}{where}" for label, where in run_files(run, summary)]
+    return "\n".join(lines)
+
+
+def run_files(run, summary: dict) -> list[tuple[str, str]]:
+    """(label, path) of what a run directory holds, for the final report; paths inside it are
+    given relative to it (the first row)."""
+    p = run.path
+
+    def rel(path) -> str:
+        try:
+            return str(Path(path).relative_to(p))
+        except ValueError:
+            return str(path)
+
+    files = [("run directory", f"{p}/")]
+    plots = sorted(p.glob("plots/*.png"), reverse=True)  # learning_curves first
+    if plots:
+        files.append(("plots", ", ".join(rel(f) for f in plots)))
+    for key in ("final_eval", "final_eval_best"):
+        result = summary.get(key) or {}
+        if result.get("eval_dir") and not result.get("same_as_last"):
+            video = f" (video: {Path(result['video']).name})" if result.get("video") else ""
+            files.append((f"eval ({result.get('checkpoint', '')})", rel(result["eval_dir"]) + "/" + video))
+    if not any(label.startswith("eval") for label, _ in files) and any(run.eval.glob("*")):
+        files.append(("eval", "eval/"))
+    numbered = sorted((d for d in run.checkpoints.rglob("*") if d.is_dir() and d.name.isdigit() and d.parent.name != "best"),
+                      key=lambda d: (str(d.parent), int(d.name)))
+    if numbered:
+        files.append(("checkpoint", f"{rel(numbered[-1])} (last)"))
+    best = sorted((d for d in run.checkpoints.rglob("best/*") if d.is_dir() and d.name.isdigit()), key=lambda d: int(d.name))
+    if best:
+        files.append(("best checkpoint", f"{rel(best[-1])} (mjxlab eval|export RUN --checkpoint best)"))
+    export = summary.get("export") or {}
+    for f in export.get("files", [export["model"]] if "model" in export else []):
+        parity = export.get("max_abs_diff_mu_u")
+        note = f" (JAX vs ONNX: max |mu_u diff| {parity:.1e})" if parity is not None and str(f) == str(export.get("model")) else ""
+        files.append(("export", f"{rel(f)}{note}"))
+    files.append(("metrics", "metrics.jsonl (format: docs/run_directory.md), tb/ (tensorboard --logdir RUN/tb)"))
+    files.append(("summary", "summary.json (all of the above figures)"))
+    return files
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    return _run_request(args, "eval")
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    return _run_request(args, "export")
+
+
+def _run_request(args: argparse.Namespace, command: str) -> int:
+    """`mjxlab eval|export RUN [options]`: the options are those of the run's job (its request)."""
+    from mjxlab import jobs
     from mjxlab.run.rundir import RunDir
 
+    if args.general_help or args.run is None:
+        print(REQUEST_HELP[command])
+        return 0 if args.general_help else 2
+    import_mjx_quietly()  # the run's job imports MJX
     run = RunDir.open(_run_dir_of(args.run))
-    cfg = run.load_config()
-    summary = registry.job(cfg.task).evaluate(run, track=args.track, seeds=args.seeds, video=not args.no_video)
-    print(json.dumps(summary, indent=1, default=str))
+    task = run.load_config().task
+    request_cls = jobs.eval_request_class(task) if command == "eval" else jobs.export_request_class(task)
+    what = f"{task} {command}"
+    if any(o in ("-h", "--help") for o in args.options):
+        print(jobs.request_help(request_cls, f"{command} {args.run}"))
+        return 0
+    preset = {"checkpoint": _checkpoint_of(args.run)} if _checkpoint_of(args.run) else {}
+    request = jobs.build_request(request_cls, args.options, what, preset)
+    result = jobs.evaluate(run, request) if command == "eval" else jobs.export(run, request)
+    if command == "eval" and result.get("eval_dir"):  # the job printed its figures and folder
+        print(f"summary: {Path(result['eval_dir']) / 'summary.json'}")
+    elif command == "export" and result.get("files"):  # the exporter printed its stages
+        print("written:\n" + "\n".join(f"  {f}" for f in result["files"]))
+    else:
+        print(json.dumps(result, indent=1, default=str))
     return 0
+
+
+def shipped_configs() -> list[Path]:
+    """The YAML configs under ./configs and the repository's configs/ (an editable install)."""
+    roots = [Path.cwd() / "configs", Path(__file__).resolve().parents[1] / "configs"]
+    seen: dict[Path, Path] = {}
+    for root in roots:
+        if root.is_dir():
+            for f in sorted(root.rglob("*.yaml")):
+                seen.setdefault(f.resolve(), f)
+    return list(seen.values())
+
+
+def cmd_configs(args: argparse.Namespace) -> int:
+    """`mjxlab configs`: each shipped config with its task and the first line of its comment."""
+    found = shipped_configs()
+    if not found:
+        print("no configs/ folder here or beside the mjxlab sources; a config is any YAML file with a `task:` key")
+        return 1
+    rows = []
+    for f in found:
+        text = f.read_text()
+        task = next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("task:")), "")
+        comment = next((line.lstrip("# ").strip() for line in text.splitlines() if line.startswith("#")), "")
+        try:
+            shown = f.relative_to(Path.cwd())
+        except ValueError:
+            shown = f
+        rows.append((str(shown), task or "(experiment)", comment))
+    width = max(len(r[0]) for r in rows)
+    for name, task, comment in rows:
+        print(f"{name:<{width}}  {task:<14}  {comment}")
+    print("\nmjxlab train CONFIG [--show]: train one (--show: print it resolved, every valid key, and stop); "
+          "override any key as key=value.\n(experiment): `mjxlab experiment NAME CONFIG`.")
+    return 0
+
+
+REQUEST_HELP = {
+    "eval": "usage: mjxlab eval RUN_OR_CKPT [options]\n\nEvaluate a run (or one of its checkpoints). The options are "
+            "the run's job's:\n`mjxlab eval RUN --help` lists them (e.g. lane_keeping: --track, --seeds, --video/--no-video, "
+            "--checkpoint).",
+    "export": "usage: mjxlab export RUN_OR_CKPT --out FILE [options]\n\nExport a run's policy with its parity report. The "
+              "options are the run's exporter's:\n`mjxlab export RUN --help` lists them (e.g. lane_keeping: --out, --opset, "
+              "--quantize, --checkpoint).",
+}
 
 
 def _run_dir_of(path: str) -> Path:
@@ -105,20 +292,12 @@ def _run_dir_of(path: str) -> Path:
     raise FileNotFoundError(f"{path} is neither a run directory nor a checkpoint inside one (no config.yaml found above it)")
 
 
-def cmd_export(args: argparse.Namespace) -> int:
-    from mjxlab.run.rundir import RunDir
-
-    run = RunDir.open(_run_dir_of(args.run))
-    cfg = run.load_config()
-    module = registry.exporter(cfg.task)
-    report = module.export_run(run, out=Path(args.out), opset=args.opset, quantize=args.quantize, checkpoint=_checkpoint_step(args.run))
-    print(json.dumps(report, indent=1, default=str))
-    return 0
-
-
-def _checkpoint_step(path: str) -> int | None:
+def _checkpoint_of(path: str) -> str | None:
+    """The checkpoint a path names: runs/x/checkpoints[/<phase>]/1200 -> "1200", .../best/N -> "best"."""
     p = Path(path)
-    return int(p.name) if p.name.isdigit() and p.parent.name == "checkpoints" else None
+    if not p.name.isdigit() or "checkpoints" not in p.parts:
+        return None
+    return "best" if p.parent.name == "best" else p.name
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -167,12 +346,14 @@ def _split_key_value(item: str, flag: str) -> tuple[str, object]:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    import_mjx_quietly()
     return int(registry.benchmark(args.name).main([args.name, *args.rest]) or 0)
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     from mjxlab.run.rundir import RunDir
 
+    import_mjx_quietly()
     module = registry.experiment(args.name)
     path, overrides = _split_config_and_overrides(args.items)
     values = config_lib.read_yaml(path) if path else {}
@@ -202,61 +383,30 @@ launchers:
   mjxlab sweep --summarise runs/lane_keeping-sweep-20261214-120000 runs/other-run-dir"""
 
 
-QUERY_HELP = """Ask the ground-truth query API (tasks/field_graph/query.py) about a sampled tabletop scene.
-
-questions (objects are scene slots, -1 is the table; points are world metres):
-  scene                        list the objects (shape, material, size, pose, mass, support)
-  sdf X Y Z                    signed distance to the nearest object
-  normal X Y Z                 outward surface normal of the nearest object
-  material X Y Z [DX DY DZ]    material there (along direction D if given)
-  grasp_band I                 F_min = m g / (2 mu), F_max = F_crush
-  support_chain I              I -> ... -> table (-1), from the MJX contacts
-  contact_response A B [N]     max static friction mu N and Hertz / flat-punch deformation
-  what_if_remove I             remove I, step MJX, report which objects fall
-
-The scene is sampled from --scene-seed and settled in MJX first (tens of seconds of compilation
-on CPU); --settle-steps 0 skips MJX and uses the generator's poses and support tree."""
-
-
-def cmd_query(args: argparse.Namespace) -> int:
-    from mjxlab.tasks.field_graph import query
-    from mjxlab.tasks.tabletop import scenes
-
-    cfg = scenes.SceneConfig(max_objects=args.max_objects, min_objects=min(args.min_objects, args.max_objects),
-                             stack_prob=args.stack_prob, settle_steps=args.settle_steps)
-    try:
-        answer = query.answer_cli(args.question, [float(a) for a in args.args], args.scene_seed, cfg)
-    except ValueError as err:
-        raise config_lib.ConfigError(str(err)) from None
-    print(json.dumps(answer, indent=1))
-    return 0
-
-
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="mjxlab", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("train", help="train a job from a config file")
+    p = sub.add_parser("train", help="train a job from a config file (`mjxlab configs` lists them)",
+                       epilog="configs that ship: `mjxlab configs`; the resolved config and its valid keys: `mjxlab train CONFIG --show`")
     p.add_argument("items", nargs="*", help="CONFIG.yaml then key=value overrides")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its last checkpoint")
     p.add_argument("--runs", default="runs", help="where run directories go (default: runs/)")
     p.add_argument("--name", help="run directory prefix (default: the config file's name)")
     p.add_argument("--seeds", help=argparse.SUPPRESS)
+    p.add_argument("--show", action="store_true", help="print the resolved config (every valid key, defaults included) and exit")
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("eval", help="evaluate a run (every trained seed)")
-    p.add_argument("run", metavar="RUN_OR_CKPT")
-    p.add_argument("--track", help="evaluate on another track file")
-    p.add_argument("--seeds", type=int, help="repeats of the spawn catalogue")
-    p.add_argument("--no-video", action="store_true")
-    p.set_defaults(func=cmd_eval)
+    p = sub.add_parser("configs", help="list the configs that ship (mjxlab train CONFIG --show: one resolved)")
+    p.set_defaults(func=cmd_configs)
 
-    p = sub.add_parser("export", help="export a trained policy to ONNX with its parity report")
-    p.add_argument("run", metavar="RUN_OR_CKPT")
-    p.add_argument("--out", required=True)
-    p.add_argument("--opset", type=int, default=17)
-    p.add_argument("--quantize", choices=["int8"], default=None)
-    p.set_defaults(func=cmd_export)
+    for command, help_text in (("eval", "evaluate a run (every trained seed); `mjxlab eval RUN --help`: its options"),
+                               ("export", "export a trained policy with its parity report; `mjxlab export RUN --help`")):
+        p = sub.add_parser(command, help=help_text, add_help=False)
+        p.add_argument("-h", "--help", action="store_true", dest="general_help")
+        p.add_argument("run", metavar="RUN_OR_CKPT", nargs="?")
+        p.add_argument("options", nargs=argparse.REMAINDER, help="the job's options")
+        p.set_defaults(func=cmd_eval if command == "eval" else cmd_export)
 
     p = sub.add_parser("sweep", help="train seeds in one vmapped program, or as a job array; summarise runs",
                        description=SWEEP_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -290,23 +440,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--results", default="results")
     p.set_defaults(func=cmd_experiment)
 
-    p = sub.add_parser("query", help="ask physical questions about a tabletop scene (JSON answers)",
-                       description=QUERY_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("question", choices=["scene", "sdf", "normal", "material", "grasp_band", "support_chain",
-                                         "contact_response", "what_if_remove"])
-    p.add_argument("args", nargs="*", help="the question's numbers (see above)")
-    p.add_argument("--scene-seed", type=int, default=0)
-    p.add_argument("--max-objects", type=int, default=4)
-    p.add_argument("--min-objects", type=int, default=2)
-    p.add_argument("--stack-prob", type=float, default=0.7)
-    p.add_argument("--settle-steps", type=int, default=60, help="MJX steps of 4 ms before answering (0: no MJX)")
-    p.set_defaults(func=cmd_query)
+    for name, command in registry.COMMANDS.items():  # run by `main` before this parser; listed here for --help
+        sub.add_parser(name, help=command.help, add_help=False)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if hasattr(sys.stdout, "reconfigure"):  # a pipe (tee, nohup, CI, SLURM) gets each line as it is printed
+        sys.stdout.reconfigure(line_buffering=True)
     try:
+        if argv and argv[0] in registry.COMMANDS:  # a task's command parses its own arguments
+            import_mjx_quietly()
+            return int(registry.command(argv[0]).main(argv[1:]) or 0)
+        args = build_parser().parse_args(argv)
         return args.func(args)
     except config_lib.ConfigError as err:
         print(f"mjxlab: config error: {err}", file=sys.stderr)

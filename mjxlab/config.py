@@ -20,11 +20,12 @@ import yaml
 from omegaconf import OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
 
+from mjxlab import registry
+from mjxlab.errors import ConfigError
+
+__all__ = ["ConfigError", "build", "config_hash", "load_config", "read_yaml", "to_dict", "to_yaml"]
+
 T = TypeVar("T")
-
-
-class ConfigError(ValueError):
-    """A config file or override is wrong; the message says which key and how to fix it."""
 
 
 def _valid_keys(cls: type, dotted: str) -> list[str]:
@@ -86,8 +87,6 @@ def read_yaml(path: str | Path) -> dict:
 
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Any:
     """Load a job config: the file's `task:` key picks the dataclass from the registry."""
-    from mjxlab import registry
-
     data = read_yaml(path)
     task = data.get("task")
     for o in overrides:

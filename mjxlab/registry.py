@@ -1,17 +1,26 @@
-"""Where the CLI finds jobs, experiments and benchmarks, by name, imported only when used.
+"""Where the CLI finds jobs, exporters, experiments, benchmarks and commands, by name.
 
-A job module (one per task family) provides `Config` (a frozen dataclass with a `task` field),
-`train(cfg, run_dir, resume=False)` and `evaluate(run_dir, **options)`. An experiment module
-provides `Config` and `run(cfg, out_dir) -> dict`. A benchmark module provides `main(argv)`.
+The framework imports no task: every table maps a name to a module path, imported only when
+that name is used. What each kind of module provides:
+
+* job (one per task family): `Config`, `EvalRequest`, `train`, `evaluate` (`mjxlab.jobs`);
+* exporter (export/, per job that exports): `ExportRequest`, `export(run, request)`, and
+  optionally `on_finish(run, cfg)`, the export `mjxlab train` makes at the end (`mjxlab.jobs`);
+* experiment: `Config` and `run(cfg, out_dir) -> dict`;
+* benchmark and command: `main(argv) -> int` (`mjxlab bench NAME ...`, `mjxlab NAME ...`).
 """
 
 from __future__ import annotations
 
 import importlib
 from types import ModuleType
+from typing import NamedTuple
+
+from mjxlab.errors import ConfigError
 
 JOBS: dict[str, str] = {
     "lane_keeping": "mjxlab.tasks.lane_keeping.job",
+    "ppo": "mjxlab.tasks.ppo.job",
     "act_arm": "mjxlab.tasks.arm.job",
     "field_graph": "mjxlab.tasks.field_graph.job",
 }
@@ -36,10 +45,18 @@ BENCHMARKS: dict[str, str] = {
 }
 
 
+class Command(NamedTuple):
+    module: str
+    help: str  # one line for `mjxlab --help`, shown without importing the module
+
+
+COMMANDS: dict[str, Command] = {
+    "query": Command("mjxlab.tasks.field_graph.query_cli", "ask physical questions about a tabletop scene (JSON answers)"),
+}
+
+
 def _lookup(table: dict[str, str], kind: str, name: str) -> ModuleType:
     if name not in table:
-        from mjxlab.config import ConfigError
-
         raise ConfigError(f"unknown {kind} {name!r}; available: {', '.join(sorted(table)) or '(none)'}")
     return importlib.import_module(table[name])
 
@@ -60,9 +77,18 @@ def exporter(task: str) -> ModuleType:
     return _lookup(EXPORTERS, "exporter for task", task)
 
 
+def exporter_or_none(task: str) -> ModuleType | None:
+    """The task's exporter module, or None for a task that exports nothing."""
+    return exporter(task) if task in EXPORTERS else None
+
+
 def experiment(name: str) -> ModuleType:
     return _lookup(EXPERIMENTS, "experiment", name)
 
 
 def benchmark(name: str) -> ModuleType:
     return _lookup(BENCHMARKS, "benchmark", name)
+
+
+def command(name: str) -> ModuleType:
+    return _lookup({k: c.module for k, c in COMMANDS.items()}, "command", name)

@@ -28,6 +28,9 @@ else:
 # scheduled longest first; everything else keeps its collection order after them.
 COST = {
     "tests/test_notebooks.py::test_field_graph_notebook_runs": 125,
+    "tests/test_jobs.py::test_every_job_trains_resumes_evaluates_and_exports[act_arm]": 120,  # quiet-machine guesses
+    "tests/test_jobs.py::test_every_job_trains_resumes_evaluates_and_exports[lane_keeping]": 90,
+    "tests/test_jobs.py::test_every_job_trains_resumes_evaluates_and_exports[field_graph]": 90,
     "tests/test_notebooks.py::test_notebook_runs_and_shows_its_figures": 110,
     "tests/arm/test_act.py::test_act_trains_and_its_loss_falls": 90,  # with the tests/arm demos
     "tests/field_graph/test_models.py::test_swapped_materials_are_a_hard_negative": 85,  # the module's fixtures

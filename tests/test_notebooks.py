@@ -18,7 +18,8 @@ from nbclient import NotebookClient
 NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "lane_keeping.ipynb"
 
 OWN_FIGURES = 5  # track map, clean frames, randomised grid, quick-preset frames, reward terms of the scripted drive
-RUN_PNGS = ("plots/learning_curves.png", "plots/diagnostics.png", "eval/eval_failure_histogram.png", "eval/eval_trajectories.png")
+RUN_PNGS = ("plots/learning_curves.png", "plots/diagnostics.png", "eval/last-carolo_default/seed0_failure_histogram.png",
+            "eval/last-carolo_default/seed0_trajectories.png")
 
 
 def test_notebook_is_stored_without_outputs():
@@ -50,7 +51,7 @@ def test_notebook_runs_and_shows_its_figures(tmp_path, monkeypatch):
     run = runs[0]
     for name in RUN_PNGS:
         assert (run / name).stat().st_size > 10_000, name
-    assert (run / "eval" / "eval_rollout.gif").is_file() and (run / "summary.json").is_file()
+    assert (run / "eval" / "last-carolo_default" / "rollout_seed0.gif").is_file() and (run / "summary.json").is_file()
     assert any(p.name.isdigit() for p in (run / "checkpoints").iterdir())
 
     for lane in ("outer", "inner"):

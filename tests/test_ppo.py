@@ -13,37 +13,43 @@ from scipy.stats import norm
 from mjxlab.rl import ppo
 
 
-@pytest.mark.parametrize("mu,std,limit", [(0.0, 0.35, 45.0), (0.8, 0.2, 90.0), (-1.5, 0.1, 60.0)])
-def test_log_prob_matches_numerical_density_of_executed_action(mu, std, limit):
-    """d/da P(limit * tanh(u) <= a), by central differences of the Normal CDF, is exp(log_prob)."""
-    a = np.linspace(-0.97, 0.97, 41) * limit
-    h = 1e-4 * limit
-    cdf = lambda x: norm.cdf((np.arctanh(x / limit) - mu) / std)  # noqa: E731
+@pytest.mark.parametrize("mu,std", [(0.0, 0.35), (0.8, 0.2), (-1.5, 0.1)])
+def test_log_prob_matches_numerical_density_of_executed_action(mu, std):
+    """d/da P(tanh(u) <= a), by central differences of the Normal CDF, is exp(log_prob)."""
+    a = np.linspace(-0.97, 0.97, 41)
+    h = 1e-4
+    cdf = lambda x: norm.cdf((np.arctanh(x) - mu) / std)  # noqa: E731
     numeric = (cdf(a + h) - cdf(a - h)) / (2 * h)
-    ours = np.exp(np.asarray(ppo.action_log_prob(jnp.asarray(a), mu, math.log(std), limit)))
+    ours = np.exp(np.asarray(ppo.action_log_prob(jnp.asarray(a)[:, None], mu, math.log(std))))
     np.testing.assert_allclose(ours, numeric, rtol=2e-3, atol=1e-7)
 
 
 def test_log_prob_integrates_to_one():
-    limit = 90.0
-    a = np.linspace(-limit, limit, 200001)[1:-1]
-    p = np.exp(np.asarray(ppo.action_log_prob(jnp.asarray(a, jnp.float64) if jax.config.jax_enable_x64 else jnp.asarray(a), 0.3, math.log(0.35), limit)))
+    a = np.linspace(-1, 1, 200001)[1:-1]
+    p = np.exp(np.asarray(ppo.action_log_prob(jnp.asarray(a)[:, None], 0.3, math.log(0.35))))
     assert np.trapezoid(p, a) == pytest.approx(1.0, abs=2e-3)
 
 
+def test_log_prob_of_several_dimensions_is_the_sum_of_their_densities():
+    """Independent dimensions: the joint density of a 3-D action is the product of 1-D ones."""
+    rng = np.random.default_rng(0)
+    a = rng.uniform(-0.95, 0.95, size=(7, 3))
+    mu, log_std = rng.normal(size=3), np.log(rng.uniform(0.1, 0.6, size=3))
+    joint = ppo.action_log_prob(jnp.asarray(a), jnp.asarray(mu), jnp.asarray(log_std))
+    per_dim = sum(ppo.action_log_prob(jnp.asarray(a[:, d : d + 1]), mu[d], log_std[d]) for d in range(3))
+    assert joint.shape == (7,)
+    np.testing.assert_allclose(joint, per_dim, rtol=1e-5)
+
+
 def test_u_and_action_forms_agree():
-    u = jnp.linspace(-3, 3, 13)
-    limit = jnp.full_like(u, 70.0)
-    via_u = ppo.squashed_log_prob(u, 0.2, jnp.log(0.3), limit)
-    via_a = ppo.action_log_prob(limit * jnp.tanh(u), 0.2, jnp.log(0.3), limit)
+    u = jnp.linspace(-3, 3, 13)[:, None]
+    via_u = ppo.squashed_log_prob(u, 0.2, jnp.log(0.3))
+    via_a = ppo.action_log_prob(jnp.tanh(u), 0.2, jnp.log(0.3))
     np.testing.assert_allclose(via_u, via_a, rtol=1e-3, atol=1e-3)
 
 
-def test_schedules_follow_the_seed():
+def test_exploration_schedule_follows_the_seed():
     cfg = ppo.PPOConfig()
-    assert float(ppo.steering_limit(cfg, jnp.asarray(0.0))) == pytest.approx(45.0)
-    assert float(ppo.steering_limit(cfg, jnp.asarray(0.05))) == pytest.approx(67.5)
-    assert float(ppo.steering_limit(cfg, jnp.asarray(0.5))) == pytest.approx(90.0)
     assert float(ppo.exploration_std(cfg, jnp.asarray(0.0))) == pytest.approx(0.35)
     assert float(ppo.exploration_std(cfg, jnp.asarray(0.08))) == pytest.approx(0.225)
     assert float(ppo.exploration_std(cfg, jnp.asarray(1.0))) == pytest.approx(0.10)
@@ -58,38 +64,55 @@ def test_running_stats_match_numpy():
     assert float(stats.std) == pytest.approx(x.std(), rel=1e-3)
 
 
-class _ToyEnv:
-    """A batched 1-D env: obs is a scalar target in an image, reward -|tanh(u) - target|."""
+def test_running_stats_per_feature_of_vector_observations():
+    """Vector observations [B, D] are normalised per feature (scales differ by 1000x here)."""
+    rng = np.random.default_rng(1)
+    x = rng.normal([0.0, 5.0, -3.0], [0.01, 1.0, 10.0], size=(4, 500, 3))
+    stats = ppo.RunningStats.create(ppo.obs_stats_shape(jnp.zeros((8, 3))))
+    for batch in x:
+        stats = stats.update(jnp.asarray(batch))
+    np.testing.assert_allclose(stats.mean, x.reshape(-1, 3).mean(0), rtol=2e-3, atol=2e-4)
+    np.testing.assert_allclose(stats.std, x.reshape(-1, 3).std(0), rtol=2e-3)
+    assert ppo.obs_stats_shape(jnp.zeros((8, 1, 4, 4))) == ()  # images: one scalar over all pixels
 
-    def __init__(self, n):
-        self.n = n
+
+class _ToyEnv:
+    """A batched A-dimensional env: obs is a target vector (as an image or flat), reward
+    -mean|tanh(u) - target|; every step ends an episode. It reports the trainer's progress."""
+
+    def __init__(self, n, action_size=1, pixels=True):
+        self.n, self.action_size, self.pixels = n, action_size, pixels
 
     def _obs(self, target):
-        return jnp.broadcast_to(target[:, None, None, None], (self.n, 1, 2, 2))
+        return jnp.broadcast_to(target[:, :, None, None], (self.n, self.action_size, 2, 2)) if self.pixels else target
+
+    def _targets(self, rngs):
+        return jax.vmap(lambda r: jax.random.uniform(r, (self.action_size,), minval=-0.8, maxval=0.8))(rngs)
 
     def reset(self, rngs):
         from brax.envs.base import State
 
-        target = jax.vmap(lambda r: jax.random.uniform(r, (), minval=-0.8, maxval=0.8))(rngs)
-        info = {"target": target, "steer_limit_deg": jnp.full(self.n, 90.0), "rng": rngs}
-        return State(pipeline_state=None, obs=self._obs(target), reward=jnp.zeros(self.n), done=jnp.zeros(self.n), metrics={"progress": jnp.zeros(self.n)}, info=info)
+        target = self._targets(rngs)
+        info = {"target": target, "train_progress": jnp.zeros(self.n), "rng": rngs}
+        metrics = {"progress": jnp.zeros(self.n), "seen_progress": jnp.zeros(self.n)}
+        return State(pipeline_state=None, obs=self._obs(target), reward=jnp.zeros(self.n), done=jnp.zeros(self.n), metrics=metrics, info=info)
 
     def step(self, state, action):
         target = state.info["target"]
-        reward = -jnp.abs(action[:, 0] - target)
+        reward = -jnp.abs(action - target).mean(axis=-1)
         rng = jax.vmap(lambda r: jax.random.split(r)[0])(state.info["rng"])
-        new_target = jax.vmap(lambda r: jax.random.uniform(r, (), minval=-0.8, maxval=0.8))(rng)
-        info = {**state.info, "target": new_target, "rng": rng}
-        return state.replace(obs=self._obs(new_target), reward=reward, done=jnp.ones(self.n), metrics={"progress": -reward}, info=info)
+        info = {**state.info, "target": self._targets(rng), "rng": rng}
+        metrics = {"progress": -reward, "seen_progress": state.info["train_progress"]}
+        return state.replace(obs=self._obs(info["target"]), reward=reward, done=jnp.ones(self.n), metrics=metrics, info=info)
 
 
 class Net(nn.Module):
-    """A tiny policy: mu = w * mean(obs) + b, same for the value."""
+    """A tiny policy for the 1-D toy: mu = w * mean(obs) + b, same for the value."""
 
     @nn.compact
     def __call__(self, obs):
         x = obs.reshape((obs.shape[0], -1)).mean(axis=1, keepdims=True)
-        mu = nn.Dense(1, kernel_init=nn.initializers.zeros)(x)[:, 0]
+        mu = nn.Dense(1, kernel_init=nn.initializers.zeros)(x)
         value = nn.Dense(1)(x)[:, 0]
         log_std = self.param("log_std", nn.initializers.constant(math.log(0.35)), (1,))
         return mu, jnp.broadcast_to(log_std, mu.shape), value
@@ -107,10 +130,21 @@ def test_gae_matches_a_hand_computation():
     np.testing.assert_allclose(ret, np.array([a0, a1, a2]) + np.array(v), rtol=1e-6)
 
 
+def test_gae_gives_truncated_steps_no_advantage_and_cuts_the_chain():
+    # a time limit cut the episode at t=1 (done and truncated): no advantage there, and t=0 does
+    # not bootstrap through it into the next episode's values
+    g, lam = 0.99, 0.9
+    r, v, d, tr, last = [1.0, 2.0, 3.0], [0.5, 0.4, 0.3], [0.0, 1.0, 0.0], [0.0, 1.0, 0.0], 0.2
+    adv, _ = ppo.generalized_advantages(*map(jnp.asarray, (r, v, d, last)), g, lam, truncation=jnp.asarray(tr))
+    a2 = 3.0 + g * 0.2 - 0.3
+    a0 = 1.0 + g * 0.4 - 0.5  # the chain from t=1 is cut (A_1 = 0)
+    np.testing.assert_allclose(adv, [a0, 0.0, a2], rtol=1e-6)
+
+
 @pytest.fixture(scope="module")
 def toy_run():
     cfg = ppo.PPOConfig(num_envs=64, unroll_length=4, num_minibatches=4, total_env_steps=64 * 4 * 60, updates_per_chunk=60,
-                        anneal_std=False, limit_start_deg=90.0, entropy_coef=0.0, learning_rate=3e-3)
+                        anneal_std=False, entropy_coef=0.0, learning_rate=3e-3)
     fns = ppo.make_train(cfg, _ToyEnv(64), Net())
     state = fns.init(jax.random.PRNGKey(0))
     first = jax.jit(fns.update)(state)[1]
@@ -147,15 +181,46 @@ def test_unrolled_update_equals_looped_update():
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
-def test_std_is_annealed_and_limit_ramped_in_training():
+def test_std_is_annealed_and_progress_reaches_the_env():
     cfg = ppo.PPOConfig(num_envs=16, unroll_length=4, num_minibatches=2, total_env_steps=16 * 4 * 10, updates_per_chunk=10,
-                        std_anneal_end=0.5, limit_ramp_end=0.5)
+                        std_anneal_end=0.5)
     fns = ppo.make_train(cfg, _ToyEnv(16), Net())
     state, _ = jax.jit(fns.update_chunk)(fns.init(jax.random.PRNGKey(0)))
     assert float(jnp.exp(state.params["params"]["log_std"][0])) == pytest.approx(0.10, rel=1e-4)
-    state1, m1 = jax.jit(fns.update)(fns.init(jax.random.PRNGKey(0)))
-    assert float(m1["ppo/steer_limit_deg"]) == pytest.approx(45.0)
+    update = jax.jit(fns.update)
+    state1, m1 = update(fns.init(jax.random.PRNGKey(0)))
     assert float(jnp.exp(state1.params["params"]["log_std"][0])) == pytest.approx(0.35 + (0.1 - 0.35) * 0.1 / 0.5, rel=1e-4)
+    # the curriculum channel: the env saw progress 0.0 during the first update, 0.1 during the second
+    assert float(m1["train/seen_progress"]) == 0.0
+    assert float(update(state1)[1]["train/seen_progress"]) == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize("log_std", ["global", "per_dim", "state"])
+def test_ppo_learns_a_three_dimensional_action_from_vector_observations(log_std):
+    """Any action size, vector observations (MLP), each log-std mode, separate trunks."""
+    from mjxlab.nets.actor_critic import ActorCritic, NetworkConfig
+
+    net = ActorCritic.from_config(NetworkConfig(kind="mlp", hidden=(32,), activation="tanh", shared_trunk=False,
+                                                value_hidden=(16,), log_std=log_std), action_size=3)
+    cfg = ppo.PPOConfig(num_envs=64, unroll_length=4, num_minibatches=4, total_env_steps=64 * 4 * 40, updates_per_chunk=40,
+                        anneal_std=log_std != "state", std_init=0.3, entropy_coef=0.0, learning_rate=3e-3,
+                        normalize_observations=True)
+    fns = ppo.make_train(cfg, _ToyEnv(64, action_size=3, pixels=False), net)
+    state = fns.init(jax.random.PRNGKey(0))
+    assert state.obs_stats.mean.shape == (3,)
+    first = jax.jit(fns.update)(state)[1]
+    _, metrics = jax.jit(fns.update_chunk)(state)
+    assert float(metrics["train/reward_mean"]) > float(first["train/reward_mean"]) + 0.1
+
+
+def test_annealing_a_state_dependent_std_is_refused_by_name():
+    from mjxlab.config import ConfigError
+    from mjxlab.nets.actor_critic import ActorCritic, NetworkConfig
+
+    net = ActorCritic.from_config(NetworkConfig(kind="mlp", hidden=(8,), log_std="state"), action_size=2)
+    fns = ppo.make_train(ppo.PPOConfig(num_envs=8, unroll_length=2, num_minibatches=2), _ToyEnv(8, 2, pixels=False), net)
+    with pytest.raises(ConfigError, match="ppo.anneal_std"):
+        fns.init(jax.random.PRNGKey(0))
 
 
 def test_time_limit_stops_as_at_the_end_with_a_final_checkpoint(tmp_path):
@@ -172,7 +237,7 @@ def test_time_limit_stops_as_at_the_end_with_a_final_checkpoint(tmp_path):
     assert int(state.update[0]) == 1 and summary["stopped_at_time_limit_s"] == 1e-6
     assert [r["update"] for r in run.read_metrics()] == [1]
     ckpt = Checkpointer(run.checkpoints)
-    assert ckpt.latest_step() == 1
+    assert ckpt.latest_step() == 8 * 2  # checkpoints are numbered in the job's step unit: env steps
     ckpt.close()
 
 

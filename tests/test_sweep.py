@@ -130,7 +130,7 @@ def test_submitit_local_job_array_trains_a_resumable_run_directory(tmp_path):
     assert job["seeds"] == [3] and run == sweep_dir / "seed3"
     cfg = yaml.safe_load((run / "config.yaml").read_text())
     assert (cfg["loop"]["seed"], cfg["loop"]["num_seeds"]) == (3, 1)
-    assert (run / "checkpoints" / "1").is_dir() and (run / "summary.json").exists()  # resumable: `mjxlab train --resume RUN`
+    assert (run / "checkpoints" / "64").is_dir() and (run / "summary.json").exists()  # resumable: `mjxlab train --resume RUN`
     assert (sweep_dir / "submitit" / f"{job['job_id']}_0_log.out").exists()
     assert cli.main(["sweep", "--summarise", str(sweep_dir)]) == 0
     table = json.loads((sweep_dir / "summary.json").read_text())

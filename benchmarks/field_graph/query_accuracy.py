@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         run = RunDir.open(args.run)
     train_s = time.time() - t0
-    result = job.evaluate(run, query_scenes=args.scenes, query_what_if=not args.no_what_if)
+    result = job.evaluate(run, job.EvalRequest(query_scenes=args.scenes, query_what_if=not args.no_what_if))
     name = args.name or (Path(args.config).stem if args.config else run.path.name)
     record = {
         "benchmark": "field_graph_query_accuracy", "command": provenance.script_command(repo=REPO),

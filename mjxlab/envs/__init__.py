@@ -10,6 +10,7 @@ from brax.envs.base import Env, State, Wrapper
 from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 
 from .base import PixelEnv
-from .wrappers import AutoReset, wrap_for_training
+from .wrappers import TRAIN_PROGRESS, AutoReset, EpisodeStats, wrap_for_training
 
-__all__ = ["Env", "State", "Wrapper", "PixelEnv", "AutoReset", "EpisodeWrapper", "VmapWrapper", "wrap_for_training"]
+__all__ = ["Env", "State", "Wrapper", "PixelEnv", "AutoReset", "EpisodeStats", "EpisodeWrapper", "VmapWrapper",
+           "TRAIN_PROGRESS", "wrap_for_training"]

@@ -1,33 +1,69 @@
-"""The seed-004 pixel actor-critic: strided convs, a tanh MLP trunk, mean and value heads.
+"""Actor-critic networks for PPO over actions in [-1, 1]^A: pixel or vector observations.
 
-Input `obs` is NCHW float in [0, 1] (the deploy contract's layout); the module transposes to NHWC
-for Flax and may average-pool first (`pool`) so that a quick CPU preset can run a smaller
-internal resolution behind the same contract.
+`ActorCritic(obs) -> (mu, log_std, value)` with `mu`, `log_std` of shape [B, A] (pre-tanh) and
+`value` of shape [B]. By `NetworkConfig`:
+
+- `kind`: `pixel` is the seed-004 trunk (strided ReLU convs on NCHW frames in [0, 1], then an
+  MLP); `mlp` is an MLP on flat vector observations.
+- `shared_trunk`: one trunk feeds the mean and value heads (the seed's), or the policy and the
+  value have trunks of their own (brax's layout; `value_hidden` sizes the value trunk).
+- `log_std`: `global` (one parameter for every dimension, the seed's), `per_dim` (a parameter
+  per dimension) or `state` (a head output, `softplus(x) + min_std` as brax's tanh-Normal).
+
+The pixel trunk may average-pool first (`pool`) so that a quick CPU preset can run a smaller
+internal resolution behind the same 120x160 contract.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from mjxlab.config import ConfigError
+
+ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "tanh": nn.tanh, "relu": nn.relu, "swish": nn.swish, "silu": nn.silu, "elu": nn.elu, "gelu": nn.gelu,
+}
+KINDS = ("pixel", "mlp")
+LOG_STD_MODES = ("global", "per_dim", "state")
+STATE_STD_MIN = 1e-3  # brax's NormalTanhDistribution floor
+
 
 @dataclass(frozen=True)
 class NetworkConfig:
+    kind: str = "pixel"  # pixel (NCHW frames, the seed's conv trunk) | mlp (flat vector observations)
     conv_features: tuple[int, ...] = (16, 32, 64)
     conv_kernels: tuple[int, ...] = (5, 5, 3)
     conv_strides: tuple[int, ...] = (2, 2, 2)
-    hidden: tuple[int, ...] = (256, 64)
-    pool: int = 1  # average-pool factor applied to the image first (1 = full resolution)
+    hidden: tuple[int, ...] = (256, 64)  # MLP layers of the (policy's, or shared) trunk
+    activation: str = "tanh"  # of the MLP layers
+    shared_trunk: bool = True  # one trunk for mean and value (the seed's); False: a value trunk of its own
+    value_hidden: tuple[int, ...] = ()  # MLP layers of a separate value trunk; () = the same as `hidden`
+    log_std: str = "global"  # global | per_dim | state
+    pool: int = 1  # pixel: average-pool factor applied to the image first (1 = full resolution)
     dtype: str = "float32"  # compute dtype: float32 or bfloat16 (params stay float32)
 
 
+def check(cfg: NetworkConfig) -> None:
+    if cfg.kind not in KINDS:
+        raise ConfigError(f"network.kind = {cfg.kind!r}; valid: {', '.join(KINDS)}")
+    if cfg.log_std not in LOG_STD_MODES:
+        raise ConfigError(f"network.log_std = {cfg.log_std!r}; valid: {', '.join(LOG_STD_MODES)}")
+    if cfg.activation not in ACTIVATIONS:
+        raise ConfigError(f"network.activation = {cfg.activation!r}; valid: {', '.join(ACTIVATIONS)}")
+    if not (len(cfg.conv_features) == len(cfg.conv_kernels) == len(cfg.conv_strides)):
+        raise ConfigError("network.conv_features, conv_kernels and conv_strides must have the same length")
+    if cfg.value_hidden and cfg.shared_trunk:
+        raise ConfigError("network.value_hidden sizes a separate value trunk: set network.shared_trunk=false too")
+
+
 class PixelTrunk(nn.Module):
-    """Strided ReLU convs then a tanh MLP: NCHW frames in [0, 1] -> features."""
+    """Strided ReLU convs then an MLP: NCHW frames in [0, 1] -> features."""
 
     conv_features: Sequence[int] = (16, 32, 64)
     conv_kernels: Sequence[int] = (5, 5, 3)
@@ -35,6 +71,7 @@ class PixelTrunk(nn.Module):
     hidden: Sequence[int] = (256, 64)
     pool: int = 1
     dtype: str = "float32"
+    activation: str = "tanh"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
@@ -50,29 +87,68 @@ class PixelTrunk(nn.Module):
             x = nn.relu(x)
         x = x.reshape((x.shape[0], -1))
         for width in self.hidden:
-            x = nn.tanh(nn.Dense(width, dtype=dtype)(x))
+            x = ACTIVATIONS[self.activation](nn.Dense(width, dtype=dtype)(x))
         return x
 
     @classmethod
-    def from_config(cls, cfg: NetworkConfig) -> "PixelTrunk":
-        return cls(cfg.conv_features, cfg.conv_kernels, cfg.conv_strides, cfg.hidden, cfg.pool, cfg.dtype)
+    def from_config(cls, cfg: NetworkConfig, hidden: Sequence[int] | None = None) -> "PixelTrunk":
+        return cls(cfg.conv_features, cfg.conv_kernels, cfg.conv_strides, cfg.hidden if hidden is None else hidden,
+                   cfg.pool, cfg.dtype, cfg.activation)
+
+
+class MLPTrunk(nn.Module):
+    """Flat vector observations [B, D] -> features."""
+
+    hidden: Sequence[int] = (256, 256)
+    activation: str = "swish"
+    dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        x = obs.reshape((obs.shape[0], -1)).astype(jnp.dtype(self.dtype))
+        for width in self.hidden:
+            x = ACTIVATIONS[self.activation](nn.Dense(width, dtype=jnp.dtype(self.dtype))(x))
+        return x
+
+
+def make_trunk(cfg: NetworkConfig, hidden: Sequence[int] | None = None) -> nn.Module:
+    if cfg.kind == "pixel":
+        return PixelTrunk.from_config(cfg, hidden)
+    return MLPTrunk(tuple(cfg.hidden if hidden is None else hidden), cfg.activation, cfg.dtype)
 
 
 class ActorCritic(nn.Module):
-    """Seed 004's network: one trunk shared by the mean and value heads, plus a global log-std."""
+    """Mean (and, with `log_std="state"`, scale) head and value head over one or two trunks."""
 
-    trunk: PixelTrunk = PixelTrunk()
+    trunk: nn.Module
+    value_trunk: nn.Module | None = None  # None: the value head reads `trunk`'s features
+    action_size: int = 1
+    log_std_mode: str = "global"
     std_init: float = 0.35
 
     @classmethod
-    def from_config(cls, cfg: NetworkConfig, std_init: float = 0.35) -> "ActorCritic":
-        return cls(PixelTrunk.from_config(cfg), std_init)
+    def from_config(cls, cfg: NetworkConfig, action_size: int = 1, std_init: float = 0.35) -> "ActorCritic":
+        check(cfg)
+        value_trunk = None if cfg.shared_trunk else make_trunk(cfg, cfg.value_hidden or cfg.hidden)
+        return cls(make_trunk(cfg), value_trunk, action_size, cfg.log_std, std_init)
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         x = self.trunk(obs)
-        dtype = jnp.dtype(self.trunk.dtype)
-        mu = nn.Dense(1, dtype=dtype, kernel_init=nn.initializers.orthogonal(0.01))(x)[:, 0].astype(jnp.float32)
-        value = nn.Dense(1, dtype=dtype)(x)[:, 0].astype(jnp.float32)
-        log_std = self.param("log_std", nn.initializers.constant(math.log(self.std_init)), (1,))
-        return mu, jnp.broadcast_to(log_std, mu.shape), value
+        dtype = x.dtype
+        a = self.action_size
+        # Layer order (mean head, value head, then the state std head) keeps the seed network's
+        # parameter names of earlier checkpoints: Dense_0 is the mean, Dense_1 the value.
+        mu = nn.Dense(a, dtype=dtype, kernel_init=nn.initializers.orthogonal(0.01))(x).astype(jnp.float32)
+        features = x if self.value_trunk is None else self.value_trunk(obs)
+        value = nn.Dense(1, dtype=dtype)(features)[:, 0].astype(jnp.float32)
+        if self.log_std_mode == "state":
+            # softplus(raw) + floor, with raw initialised so that the scale starts at std_init
+            raw_init = math.log(math.expm1(max(self.std_init - STATE_STD_MIN, 1e-6)))
+            raw = nn.Dense(a, dtype=dtype, kernel_init=nn.initializers.orthogonal(0.01),
+                           bias_init=nn.initializers.constant(raw_init))(x).astype(jnp.float32)
+            log_std = jnp.log(jax.nn.softplus(raw) + STATE_STD_MIN)
+        else:
+            shape = (1,) if self.log_std_mode == "global" else (a,)
+            log_std = jnp.broadcast_to(self.param("log_std", nn.initializers.constant(math.log(self.std_init)), shape), mu.shape)
+        return mu, log_std, value

@@ -1,19 +1,24 @@
 """Squashed-Gaussian PPO (seed 004), pure-functional, thousands of environments wide.
 
-The policy is a pre-tanh Normal `u ~ N(mu(o), sigma)` with one global log-std; the executed
-action is `a = limit * tanh(u)`, with `limit` ramped over training (45 -> 90 deg by default)
-and `sigma` annealed (0.35 -> 0.10). The log-probability PPO uses is that of the *executed*
-action, with the tanh change of variables and the per-sample limit:
+Actions live in [-1, 1]^A for any A: the policy is a pre-tanh Normal `u ~ N(mu(o), sigma(o))` per
+dimension and the env receives `tanh(u)`; what an action means (a steering rate, joint targets) is
+the env's business, and so is any curriculum. The log-probability PPO uses is that of the executed
+action, with the tanh change of variables, summed over the dimensions:
 
-    log p(a) = log N(u; mu, sigma) - log(limit) - log(1 - tanh(u)^2)
+    log p(a) = sum_d [log N(u_d; mu_d, sigma_d) - log(1 - tanh(u_d)^2)]
 
 (The seed's code adds the last term instead of subtracting it; the term depends only on `u`, so it
 cancels in the PPO ratio and in the KL estimate and training is unaffected, but only the form above
 is a density: `tests/test_ppo.py` checks it against a numerical reference.)
 
-Layout, top to bottom: distribution, schedules, config, state, rollout, advantages, loss, epoch,
-update, `make_train`. Everything is a pure function of pytrees; `train(rng)` is the whole run and
-`vmap`s over seeds, and `update_chunk` runs K updates for the host loop in `mjxlab.run.loop`.
+Training progress reaches the env through one channel: when the env's state carries
+`info["train_progress"]` (`mjxlab.envs.TRAIN_PROGRESS`), the trainer writes the fraction of the
+step budget done into it before every step (the lane env ramps its steering limit from it).
+
+Layout, top to bottom: distribution, schedules, config, state, advantages, minibatches,
+`make_train` (rollout, loss, epoch, update). Everything is a pure function of pytrees; `train(rng)`
+is the whole run and `vmap`s over seeds, and `update_chunk` runs K updates for the host loop in
+`mjxlab.run.loop`.
 
 Several devices: the functions are the same; the host loop places the state on a device mesh and
 the rollout batch and minibatches carry "env"-axis sharding hints (`mjxlab.parallel`), identities
@@ -33,6 +38,7 @@ import optax
 from flax import struct
 
 from mjxlab.config import ConfigError
+from mjxlab.envs.wrappers import TRAIN_PROGRESS
 from mjxlab.parallel import shard_env_axis
 
 LOG_2 = math.log(2.0)
@@ -50,20 +56,22 @@ def normal_log_prob(u: jax.Array, mu: jax.Array, log_std: jax.Array) -> jax.Arra
     return -0.5 * jnp.square((u - mu) / jnp.exp(log_std)) - log_std - 0.5 * math.log(2 * math.pi)
 
 
-def squashed_log_prob(u: jax.Array, mu: jax.Array, log_std: jax.Array, limit: jax.Array) -> jax.Array:
-    """Log-density of the executed action `a = limit * tanh(u)`, given its pre-tanh `u`."""
-    return normal_log_prob(u, mu, log_std) - jnp.log(limit) - log1m_tanh_sq(u)
+def squashed_log_prob(u: jax.Array, mu: jax.Array, log_std: jax.Array) -> jax.Array:
+    """Log-density of the executed action `a = tanh(u)` given its pre-tanh `u`, summed over the
+    last (action) axis: [..., A] -> [...]."""
+    return jnp.sum(normal_log_prob(u, mu, log_std) - log1m_tanh_sq(u), axis=-1)
 
 
-def action_log_prob(a: jax.Array, mu: jax.Array, log_std: jax.Array, limit: jax.Array, eps: float = 1e-6) -> jax.Array:
-    """Log-density of an executed action `a` (same units as `limit`), as the seed computes it."""
-    u = jnp.arctanh(jnp.clip(a / limit, -1 + eps, 1 - eps))
-    return squashed_log_prob(u, mu, log_std, limit)
+def action_log_prob(a: jax.Array, mu: jax.Array, log_std: jax.Array, eps: float = 1e-6) -> jax.Array:
+    """Log-density of an executed action `a` in (-1, 1)^A, [..., A] -> [...]."""
+    u = jnp.arctanh(jnp.clip(a, -1 + eps, 1 - eps))
+    return squashed_log_prob(u, mu, log_std)
 
 
 def normal_entropy(log_std: jax.Array) -> jax.Array:
-    """Entropy of the base Normal (the seed's proxy for the squashed policy's entropy)."""
-    return 0.5 + 0.5 * math.log(2 * math.pi) + log_std
+    """Entropy of the base Normal, summed over the action axis (the seed's proxy for the squashed
+    policy's entropy): [..., A] -> [...]."""
+    return jnp.sum(0.5 + 0.5 * math.log(2 * math.pi) + log_std, axis=-1)
 
 
 # ----------------------------------------------------------------------------- config + schedules
@@ -87,27 +95,24 @@ class PPOConfig:
     gamma: float = 0.995
     gae_lambda: float = 0.95
     clip_eps: float = 0.2
-    value_clip: float = 0.25
+    value_clip: float = 0.25  # <= 0: no value clipping (brax's default)
     kl_target: float = 0.05  # stop the epoch loop once an epoch's mean approx-KL exceeds it; <= 0: never
     entropy_coef: float = 0.01
     learning_rate: float = 3e-4
     anneal_learning_rate: bool = False  # linear decay to 0 over training (the seed keeps it constant)
-    max_grad_norm: float = 0.5
+    max_grad_norm: float = 0.5  # <= 0: no gradient clipping (brax's default)
     normalize_advantages: bool = True
     normalize_observations: bool = False  # running mean/std over all pixels, folded into the exported graph
     normalize_rewards: bool = False  # divide rewards by the running std of the discounted return
     reward_scale: float = 1.0
 
-    # Schedules on training progress p in [0, 1] (fraction of total_env_steps). The seed counts
-    # "episodes" with a counter that advances once per PPO update (<= 512 steps): its 500 and 800
-    # land at about 10% and 16% of its ~5000-update runs, hence the defaults below.
-    limit_start_deg: float = 45.0
-    limit_end_deg: float = 90.0
-    limit_ramp_end: float = 0.10
+    # Exploration schedule on training progress p in [0, 1] (fraction of total_env_steps). The seed
+    # counts "episodes" with a counter that advances once per PPO update (<= 512 steps): its 800
+    # lands at about 16% of its ~5000-update runs, hence the default below.
     std_init: float = 0.35
     std_min: float = 0.10
     std_anneal_end: float = 0.16
-    anneal_std: bool = True  # overwrite the global log-std with the schedule after every update (the seed does)
+    anneal_std: bool = True  # overwrite the log-std parameter with the schedule after every update (the seed does)
 
     # XLA:CPU runs convolutions inside loops several times slower than outside them: on CPU, unroll
     # the epoch and minibatch loops (same result; epochs after a KL stop are computed and discarded).
@@ -118,10 +123,6 @@ class PPOConfig:
 def linear_schedule(start: float, end: float, ramp_end: float, progress: jax.Array) -> jax.Array:
     frac = jnp.clip(progress / max(ramp_end, 1e-9), 0.0, 1.0)
     return start + frac * (end - start)
-
-
-def steering_limit(cfg: PPOConfig, progress: jax.Array) -> jax.Array:
-    return linear_schedule(cfg.limit_start_deg, cfg.limit_end_deg, cfg.limit_ramp_end, progress)
 
 
 def exploration_std(cfg: PPOConfig, progress: jax.Array) -> jax.Array:
@@ -136,18 +137,21 @@ def num_updates(cfg: PPOConfig) -> int:
 
 
 class RunningStats(struct.PyTreeNode):
-    """Scalar running mean/variance (Chan et al. parallel update)."""
+    """Running mean/variance of shape `mean.shape` (Chan et al. parallel update): scalar over all
+    pixels of a frame (the seed's), or one per feature of a vector observation."""
 
     mean: jax.Array
     var: jax.Array
     count: jax.Array
 
     @classmethod
-    def create(cls) -> "RunningStats":
-        return cls(mean=jnp.zeros(()), var=jnp.ones(()), count=jnp.full((), 1e-4))
+    def create(cls, shape: tuple[int, ...] = ()) -> "RunningStats":
+        return cls(mean=jnp.zeros(shape), var=jnp.ones(shape), count=jnp.full((), 1e-4))
 
     def update(self, x: jax.Array) -> "RunningStats":
-        batch_mean, batch_var, n = jnp.mean(x), jnp.var(x), x.size
+        """Fold in `x` of shape [..., *mean.shape] (every leading axis is a sample axis)."""
+        axes = tuple(range(x.ndim - self.mean.ndim))
+        batch_mean, batch_var, n = jnp.mean(x, axis=axes), jnp.var(x, axis=axes), x.size // max(self.mean.size, 1)
         delta = batch_mean - self.mean
         total = self.count + n
         mean = self.mean + delta * n / total
@@ -172,12 +176,12 @@ class TrainState(struct.PyTreeNode):
 
 class Transition(NamedTuple):
     obs: jax.Array
-    u: jax.Array  # pre-tanh sample
-    limit: jax.Array  # steering limit it was executed with
+    u: jax.Array  # pre-tanh sample [A]
     log_prob: jax.Array
     value: jax.Array
     reward: jax.Array
     done: jax.Array
+    truncation: jax.Array  # the episode was cut by a time limit, not ended by the task (brax's `info["truncation"]`)
     episode: dict  # per-step episode metrics, counted where done
 
 
@@ -185,20 +189,44 @@ def normalize_obs(obs: jax.Array, stats: RunningStats, enabled: bool) -> jax.Arr
     return (obs - stats.mean) / stats.std if enabled else obs
 
 
+def obs_stats_shape(obs: jax.Array) -> tuple[int, ...]:
+    """Statistics per feature for batched vector observations [B, D]; one scalar for images."""
+    return tuple(obs.shape[1:]) if obs.ndim == 2 else ()
+
+
+class PolicyHead(NamedTuple):
+    """The trained policy as training, evaluation, video and export all apply it."""
+
+    network: nn.Module
+    normalize_observations: bool
+
+    def distribution(self, params: Any, obs_stats: RunningStats, obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(mu [B, A], log_std [B, A], value [B]) of the pre-tanh Normal."""
+        return self.network.apply(params, normalize_obs(obs, obs_stats, self.normalize_observations))
+
+    def deterministic(self, policy_params: tuple, obs: jax.Array) -> jax.Array:
+        """The executed action tanh(mu) [B, A] of `policy_params = (params, obs_stats)`."""
+        params, obs_stats = policy_params
+        return jnp.tanh(self.distribution(params, obs_stats, obs)[0])
+
+
 # ----------------------------------------------------------------------------- advantages
 
 
-def generalized_advantages(reward, value, done, last_value, gamma: float, lam: float):
-    """GAE over [T, ...] arrays; `done` stops the bootstrap (the seed treats the step cap the same)."""
+def generalized_advantages(reward, value, done, last_value, gamma: float, lam: float, truncation=None):
+    """GAE over [T, ...] arrays. `done` stops the bootstrap (the seed treats its step cap the same).
+    Steps flagged in `truncation` (a time limit cut the episode; the next obs is already the next
+    episode's) get no advantage and cut the chain, as in brax's PPO."""
+    keep = jnp.ones_like(reward) if truncation is None else 1.0 - truncation
 
     def backward(carry, x):
         gae, next_value = carry
-        r, v, d = x
-        delta = r + gamma * (1.0 - d) * next_value - v
+        r, v, d, k = x
+        delta = (r + gamma * (1.0 - d) * next_value - v) * k
         gae = delta + gamma * lam * (1.0 - d) * gae
         return (gae, v), gae
 
-    _, adv = jax.lax.scan(backward, (jnp.zeros_like(last_value), last_value), (reward, value, done), reverse=True)
+    _, adv = jax.lax.scan(backward, (jnp.zeros_like(last_value), last_value), (reward, value, done, keep), reverse=True)
     return adv, adv + value
 
 
@@ -235,6 +263,7 @@ class PPO(NamedTuple):
     update_chunk: Callable[[TrainState], tuple[TrainState, dict]]
     train: Callable[[jax.Array], tuple[TrainState, dict]]
     act: Callable[..., jax.Array]
+    policy: PolicyHead
     num_updates: int
     steps_per_update: int  # env steps per update (per seed)
     updates_per_chunk: int
@@ -244,9 +273,9 @@ class PPO(NamedTuple):
 def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
     """Build the PPO functions for a batched env (`env.reset(rngs)`/`env.step`, `num_envs` wide).
 
-    `env` must be vmapped and auto-resetting; its action is `tanh(u)` in [-1, 1] and it reads the
-    steering limit in degrees from `state.info["steer_limit_deg"]`, which the trainer sets each step.
-    `network.apply(params, obs) -> (mu, log_std, value)`, each of shape [batch].
+    `env` must be vmapped and auto-resetting; its action is `tanh(u)` in [-1, 1]^A. If its state
+    carries `info["train_progress"]`, the trainer writes training progress in [0, 1] there before
+    each step. `network.apply(params, obs) -> (mu [B, A], log_std [B, A], value [B])`.
     """
     total_updates = num_updates(cfg)
     batch_size = cfg.num_envs * cfg.unroll_length
@@ -262,13 +291,19 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
         )
     gradient_steps = total_updates * cfg.num_epochs * cfg.num_minibatches
     lr = optax.linear_schedule(cfg.learning_rate, 0.0, gradient_steps) if cfg.anneal_learning_rate else cfg.learning_rate
-    optimizer = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
+    clip = [optax.clip_by_global_norm(cfg.max_grad_norm)] if cfg.max_grad_norm > 0 else []
+    optimizer = optax.chain(*clip, optax.adam(lr))
 
     def progress_of(update: jax.Array) -> jax.Array:
         return update.astype(jnp.float32) / total_updates
 
+    head = PolicyHead(network, cfg.normalize_observations)
+
     def set_log_std(params: Any, std: jax.Array) -> Any:
         inner = dict(params["params"])
+        if "log_std" not in inner:
+            raise ConfigError("ppo.anneal_std overwrites a log-std parameter, and network.log_std='state' has none: "
+                              "set ppo.anneal_std=false (or network.log_std=global|per_dim)")
         inner["log_std"] = jnp.full_like(inner["log_std"], jnp.log(std))
         return {**params, "params": inner}
 
@@ -276,11 +311,12 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
         rng, net_rng, env_rng = jax.random.split(rng, 3)
         env_state = env.reset(jax.random.split(env_rng, cfg.num_envs))
         params = network.init(net_rng, env_state.obs[:1])
-        params = set_log_std(params, jnp.asarray(cfg.std_init))
+        if cfg.anneal_std:
+            params = set_log_std(params, jnp.asarray(cfg.std_init))
         return TrainState(
             params=params,
             opt_state=optimizer.init(params),
-            obs_stats=RunningStats.create(),
+            obs_stats=RunningStats.create(obs_stats_shape(env_state.obs)),
             return_stats=RunningStats.create(),
             running_return=jnp.zeros(cfg.num_envs),
             env_state=env_state,
@@ -288,48 +324,52 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
             update=jnp.zeros((), jnp.int32),
         )
 
-    def act(params: Any, obs_stats: RunningStats, obs: jax.Array, rng: jax.Array | None, limit: jax.Array):
+    def act(params: Any, obs_stats: RunningStats, obs: jax.Array, rng: jax.Array | None):
         """(u, executed tanh(u), log_prob, value); deterministic (u = mu) when rng is None."""
-        mu, log_std, value = network.apply(params, normalize_obs(obs, obs_stats, cfg.normalize_observations))
+        mu, log_std, value = head.distribution(params, obs_stats, obs)
         u = mu if rng is None else mu + jnp.exp(log_std) * jax.random.normal(rng, mu.shape)
-        return u, jnp.tanh(u), squashed_log_prob(u, mu, log_std, limit), value
+        return u, jnp.tanh(u), squashed_log_prob(u, mu, log_std), value
 
     # --- rollout: unroll_length steps of every env under lax.scan
     def rollout(state: TrainState) -> tuple[TrainState, Transition, jax.Array]:
-        limit = steering_limit(cfg, progress_of(state.update)) * jnp.ones(cfg.num_envs)
+        progress = jnp.full((cfg.num_envs,), progress_of(state.update))
 
         def step(carry, _):
             env_state, rng = carry
             rng, act_rng = jax.random.split(rng)
-            u, squashed, log_prob, value = act(state.params, state.obs_stats, env_state.obs, act_rng, limit)
-            env_state = env_state.replace(info={**env_state.info, "steer_limit_deg": limit})
-            next_state = env.step(env_state, squashed[:, None])
+            u, squashed, log_prob, value = act(state.params, state.obs_stats, env_state.obs, act_rng)
+            if TRAIN_PROGRESS in env_state.info:  # the curriculum channel (module docstring)
+                env_state = env_state.replace(info={**env_state.info, TRAIN_PROGRESS: progress.astype(env_state.info[TRAIN_PROGRESS].dtype)})
+            next_state = env.step(env_state, squashed)
             transition = Transition(
                 obs=env_state.obs,
                 u=u,
-                limit=limit,
                 log_prob=log_prob,
                 value=value,
                 reward=next_state.reward,
                 done=next_state.done,
+                truncation=next_state.info.get("truncation", jnp.zeros_like(next_state.done)).astype(next_state.done.dtype),
                 episode=dict(next_state.metrics),
             )
             return (next_state, rng), transition
 
         (env_state, rng), traj = jax.lax.scan(step, (state.env_state, state.rng), None, cfg.unroll_length)
         traj = jax.tree.map(lambda x: shard_env_axis(x, 1), traj)  # [T, num_envs, ...]
-        _, _, _, last_value = act(state.params, state.obs_stats, env_state.obs, None, limit)
+        _, _, _, last_value = act(state.params, state.obs_stats, env_state.obs, None)
         return state.replace(env_state=env_state, rng=rng), traj, last_value
 
     # --- loss on one minibatch
     def loss_fn(params, obs_stats, batch):
-        obs, u, limit, old_log_prob, old_value, adv, ret = batch
-        mu, log_std, value = network.apply(params, normalize_obs(obs, obs_stats, cfg.normalize_observations))
-        log_prob = squashed_log_prob(u, mu, log_std, limit)
+        obs, u, old_log_prob, old_value, adv, ret = batch
+        mu, log_std, value = head.distribution(params, obs_stats, obs)
+        log_prob = squashed_log_prob(u, mu, log_std)
         ratio = jnp.exp(log_prob - old_log_prob)
         policy_loss = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
-        value_clipped = old_value + jnp.clip(value - old_value, -cfg.value_clip, cfg.value_clip)
-        value_loss = 0.5 * jnp.mean(jnp.maximum(jnp.square(value - ret), jnp.square(value_clipped - ret)))
+        if cfg.value_clip > 0:
+            value_clipped = old_value + jnp.clip(value - old_value, -cfg.value_clip, cfg.value_clip)
+            value_loss = 0.5 * jnp.mean(jnp.maximum(jnp.square(value - ret), jnp.square(value_clipped - ret)))
+        else:
+            value_loss = 0.5 * jnp.mean(jnp.square(value - ret))
         entropy = jnp.mean(normal_entropy(log_std))
         loss = policy_loss + value_loss - cfg.entropy_coef * entropy
         stats = dict(
@@ -369,14 +409,14 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
             running_return, returns_seen = jax.lax.scan(accumulate, running_return, (reward, traj.done))
             return_stats = return_stats.update(returns_seen)
             reward = reward / return_stats.std
-        adv, ret = generalized_advantages(reward, traj.value, traj.done, last_value, cfg.gamma, cfg.gae_lambda)
+        adv, ret = generalized_advantages(reward, traj.value, traj.done, last_value, cfg.gamma, cfg.gae_lambda, traj.truncation)
         if cfg.normalize_advantages:
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         obs_stats = state.obs_stats.update(traj.obs) if cfg.normalize_observations else state.obs_stats
-        data = (traj.obs, traj.u, traj.limit, traj.log_prob, traj.value, adv, ret)  # [T, num_envs, ...]
+        data = (traj.obs, traj.u, traj.log_prob, traj.value, adv, ret)  # [T, num_envs, ...]
         if cfg.inject_nan_at_update >= 0:
             poison = jnp.where(state.update == cfg.inject_nan_at_update, jnp.nan, 1.0)
-            data = data[:5] + (data[5] * poison, data[6])
+            data = data[:4] + (data[4] * poison, data[5])
 
         def epoch_cond(carry):
             i, _, _, _, kl, _ = carry
@@ -409,8 +449,9 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
         metrics = {
             **{f"ppo/{k}": v for k, v in stats.items()},
             "ppo/epochs": epochs_run,
-            "ppo/std": jnp.exp(params["params"]["log_std"]).mean(),
-            "ppo/steer_limit_deg": traj.limit[0, 0],
+            "ppo/std": (jnp.exp(params["params"]["log_std"]) if "log_std" in params["params"]
+                        else jnp.exp(head.distribution(params, obs_stats, traj.obs[0])[1])).mean(),
+            "ppo/train_progress": progress_of(next_update),
             "train/reward_mean": traj.reward.mean(),
             "train/episodes": finished,
             **episode,
@@ -447,4 +488,4 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
         state = init(rng)
         return jax.lax.scan(lambda s, _: update(s), state, None, total_updates)
 
-    return PPO(init, update, update_chunk, train, act, total_updates, batch_size, cfg.updates_per_chunk, cfg.num_envs)
+    return PPO(init, update, update_chunk, train, act, head, total_updates, batch_size, cfg.updates_per_chunk, cfg.num_envs)

@@ -14,8 +14,24 @@ import numpy as np
 
 from mjxlab.run.rundir import RunDir, read_jsonl
 
-CURVES = ("eval/progress_median", "train/progress", "eval/lap_completion_rate", "train/lap_complete")
-DIAGNOSTICS = ("ppo/policy_loss", "ppo/value_loss", "ppo/approx_kl", "ppo/epochs", "ppo/std", "ppo/steer_limit_deg")
+# (panel title, eval key drawn as points, training key drawn smoothed): one panel per quantity,
+# so a 0/1 rate never hides a progress curve
+PANELS = (("normalised progress", "eval/progress_median", "train/progress"),
+          ("lap completion", "eval/lap_completion_rate", "train/lap_complete"),
+          ("episode reward", "eval/episode_reward", "train/episode_return"))
+DIAGNOSTICS = (("ppo/policy_loss", "policy loss"), ("ppo/value_loss", "value loss"), ("ppo/entropy", "entropy [nats]"),
+               ("ppo/approx_kl", "approx. KL"), ("ppo/clip_frac", "clip fraction"), ("ppo/epochs", "epochs run (KL stop)"),
+               ("ppo/std", "policy std (pre-tanh)"), ("train/steer_limit_deg", "steering limit [deg/s]"))
+EMA = 0.9  # smoothing of the per-update training curves (the raw curve is drawn faint beneath)
+
+
+def ema(y: np.ndarray, alpha: float = EMA) -> np.ndarray:
+    """Exponential moving average, debiased at the start (as TensorBoard's smoothing)."""
+    out, acc, weight = np.empty(len(y)), 0.0, 0.0
+    for i, v in enumerate(y):
+        acc, weight = alpha * acc + (1 - alpha) * v, alpha * weight + (1 - alpha)
+        out[i] = acc / weight
+    return out
 
 
 def _series(rows: list[dict], key: str, x_key: str):
@@ -35,33 +51,54 @@ def subplots(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float] | N
 
 
 def learning_curves(run: RunDir | Path, out: Path | None = None) -> list[Path]:
-    """Write plots/learning_curves.png and plots/diagnostics.png; returns the paths."""
+    """Write plots/learning_curves.png and plots/diagnostics.png; returns the paths.
+
+    Learning curves: one row per quantity the run logged (progress, lap completion, episode
+    reward), against env steps and wall-clock; evaluations as points (the deterministic policy),
+    training episodes as an EMA over updates with the raw values faint. Diagnostics: PPO's losses,
+    entropy, KL, clip fraction, epochs, std and the steering schedule against env steps.
+    """
     run = run if isinstance(run, RunDir) else RunDir(Path(run))
     rows = read_jsonl(run.metrics_file)
     out = out or run.plots
     out.mkdir(parents=True, exist_ok=True)
-    fig, axes = subplots(1, 2, figsize=(11, 4))
-    for ax, x_key, label in ((axes[0], "env_steps", "env steps"), (axes[1], "wall_clock_s", "wall-clock [s]")):
-        for key in CURVES:
-            x, y = _series(rows, key, x_key)
+    x_key = next((k for k in ("env_steps", "optimizer_steps", "samples") if any(k in r for r in rows)), "env_steps")
+    panels = [p for p in PANELS if any(len(_series(rows, k, x_key)[0]) for k in p[1:])] or list(PANELS[:1])
+    fig, axes = subplots(len(panels), 2, figsize=(12, 3.2 * len(panels) + 0.8), squeeze=False)
+    for row_axes, (title, eval_key, train_key) in zip(axes, panels):
+        for ax, x_name, x_label in ((row_axes[0], x_key, x_key.replace("_", " ")), (row_axes[1], "wall_clock_s", "wall-clock [s]")):
+            x, y = _series(rows, train_key, x_name)
             if len(x):
-                ax.plot(x, y, marker="." if key.startswith("eval") else None, label=key)
-        ax.set_xlabel(label)
-        ax.set_ylim(-0.02, 1.02)
-        ax.grid(alpha=0.3)
-    axes[0].set_ylabel("normalised progress / rate")
-    axes[0].legend(fontsize=8)
+                ax.plot(x, y, color="tab:blue", alpha=0.2, lw=0.8)
+                ax.plot(x, ema(y), color="tab:blue", lw=1.6, label=f"{train_key} (training episodes, EMA {EMA})")
+            x, y = _series(rows, eval_key, x_name)
+            if len(x):
+                ax.plot(x, y, "o", color="tab:red", ms=5, label=f"{eval_key} (deterministic evaluation)")
+            ax.set_xlabel(x_label)
+            ax.set_ylabel(title)
+            if "reward" not in title:
+                ax.set_ylim(-0.03, 1.03)
+            ax.grid(alpha=0.3)
+        handles, labels = row_axes[0].get_legend_handles_labels()
+        if handles:  # beside the data, not on it
+            row_axes[1].legend(handles, labels, fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0)
     fig.suptitle(run.path.name)
     fig.tight_layout()
     curves = out / "learning_curves.png"
-    fig.savefig(curves, dpi=110)
+    fig.savefig(curves, dpi=110, bbox_inches="tight")
 
-    fig, axes = subplots(2, 3, figsize=(12, 6))
-    for ax, key in zip(axes.ravel(), DIAGNOSTICS):
-        x, y = _series(rows, key, "env_steps")
-        ax.plot(x, y)
+    shown = [(k, label) for k, label in DIAGNOSTICS if len(_series(rows, k, x_key)[0])] or list(DIAGNOSTICS[:1])
+    cols = 4 if len(shown) > 6 else 3
+    fig, axes = subplots(-(-len(shown) // cols), cols, figsize=(3.6 * cols, 3.0 * -(-len(shown) // cols)), squeeze=False)
+    for ax, (key, label) in zip(axes.ravel(), shown):
+        x, y = _series(rows, key, x_key)
+        ax.plot(x, y, lw=1.0)
         ax.set_title(key, fontsize=9)
+        ax.set_xlabel(x_key.replace("_", " "))
+        ax.set_ylabel(label)
         ax.grid(alpha=0.3)
+    for ax in axes.ravel()[len(shown):]:
+        ax.set_visible(False)
     fig.tight_layout()
     diag = out / "diagnostics.png"
     fig.savefig(diag, dpi=110)

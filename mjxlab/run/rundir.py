@@ -22,6 +22,7 @@ from typing import Any
 import yaml
 
 from mjxlab import config as config_lib
+from mjxlab import registry
 
 
 @dataclass
@@ -52,8 +53,6 @@ class RunDir:
         return cls(path)
 
     def load_config(self) -> Any:
-        from mjxlab import registry
-
         data = yaml.safe_load((self.path / "config.yaml").read_text())
         return config_lib.build(registry.task_config(data["task"]), data)
 
@@ -80,9 +79,10 @@ class RunDir:
     def read_metrics(self) -> list[dict]:
         return read_jsonl(self.metrics_file)
 
-    def truncate_metrics(self, after_update: int) -> None:
-        """Drop rows logged past `after_update` (a resumed run redoes them), atomically."""
-        rows = [r for r in self.read_metrics() if r.get("update", 0) <= after_update]
+    def truncate_metrics(self, key: str, after: int, phase: str = "") -> None:
+        """Drop the rows of `phase` ("" = rows without one) whose `key` is past `after`: a resumed
+        loop redoes them. Rows of other phases stay. Atomic."""
+        rows = [r for r in self.read_metrics() if r.get("phase", "") != phase or r.get(key, after) <= after]
         tmp = self.metrics_file.with_suffix(".jsonl.tmp")
         tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
         tmp.replace(self.metrics_file)
@@ -102,22 +102,30 @@ def read_jsonl(path: Path) -> list[dict]:
 
 
 def _plain(value: Any) -> Any:
+    """A JSON value: numbers as float, NaN/Inf as null (JSON has no NaN), lists element-wise."""
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, (str, bool)) or value is None:
+        return value
     try:
         value = float(value)
     except (TypeError, ValueError):
         return value
-    return value if math.isfinite(value) else str(value)
+    return value if math.isfinite(value) else None
 
 
 class MetricsLogger:
     """Appends metrics to metrics.jsonl (flushed per row) and TensorBoard.
 
-    `enabled=False` (every process but the first of a multi-host run) writes nothing.
+    Each row carries its step under the job's step unit (`env_steps`, `optimizer_steps`, ...),
+    the x axis of the TensorBoard scalars. `enabled=False` (every process but the first of a
+    multi-host run) writes nothing.
     """
 
-    def __init__(self, run: RunDir, enabled: bool = True):
+    def __init__(self, run: RunDir, step_unit: str = "env_steps", enabled: bool = True):
         from tensorboardX import SummaryWriter
 
+        self.step_unit = step_unit
         self.enabled = enabled
         if enabled:
             self._file = open(run.metrics_file, "a", buffering=1)
@@ -126,10 +134,10 @@ class MetricsLogger:
     def log(self, step: int, metrics: dict[str, Any]) -> None:
         if not self.enabled:
             return
-        row = {"env_steps": int(step), **{k: _plain(v) for k, v in metrics.items()}}
+        row = {self.step_unit: int(step), **{k: _plain(v) for k, v in metrics.items()}}
         self._file.write(json.dumps(row) + "\n")
         for key, value in row.items():
-            if key != "env_steps" and isinstance(value, float):
+            if key != self.step_unit and isinstance(value, float):
                 self._tb.add_scalar(key, value, global_step=int(step))
 
     def close(self) -> None:

@@ -33,6 +33,7 @@ import submitit
 import yaml
 
 from mjxlab import config as config_lib
+from mjxlab import jobs
 from mjxlab.run.rundir import RunDir, read_jsonl
 
 LAUNCHERS = ("local", "slurm", "submitit-local")
@@ -79,13 +80,7 @@ class TrainRun(submitit.helpers.Checkpointable):
     """
 
     def __call__(self, run_dir: str) -> dict:
-        from mjxlab import cli
-
-        code = cli.main(["train", "--resume", run_dir])
-        if code:
-            raise RuntimeError(f"`mjxlab train --resume {run_dir}` exited with status {code} (the job's log has the reason)")
-        summary = Path(run_dir) / "summary.json"
-        return json.loads(summary.read_text()) if summary.exists() else {}
+        return jobs.resume(run_dir)
 
 
 @dataclass(frozen=True)
@@ -135,19 +130,19 @@ def launch(cfg: Any, seeds: Sequence[int], launcher: str, root: str | Path, name
     groups = seed_groups(seeds, seeds_per_job)
     sweep_dir, runs = prepare_runs(cfg, groups, Path(root).absolute(), name)
     executor = make_executor(launcher, sweep_dir / "submitit", options)
-    jobs = executor.map_array(TrainRun(), [str(run.path) for run in runs])
+    submitted = executor.map_array(TrainRun(), [str(run.path) for run in runs])
     record = {
         "launcher": launcher,
         "sweep_dir": str(sweep_dir),
         "submitted": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "jobs": [{"job_id": job.job_id, "seeds": group, "run_dir": str(run.path)} for job, group, run in zip(jobs, groups, runs)],
+        "jobs": [{"job_id": job.job_id, "seeds": group, "run_dir": str(run.path)} for job, group, run in zip(submitted, groups, runs)],
         "resume_one": "mjxlab train --resume RUN_DIR",
         "summarise": f"mjxlab sweep --summarise {sweep_dir}",
     }
     (sweep_dir / "sweep.json").write_text(json.dumps(record, indent=1))
     if wait:
         failed = []
-        for job, run in zip(jobs, runs):
+        for job, run in zip(submitted, runs):
             try:
                 job.result()
             except Exception as err:  # noqa: BLE001 - report every failed job, not just the first

@@ -144,7 +144,7 @@ def closed_loop(env_cfg: ArmEnvConfig, model: ACT, variables: dict, norm: Normal
 
 
 def plot_losses(rows: list[dict], path: Path) -> None:
-    steps = [r["step"] for r in rows if "l1" in r]
+    steps = [r["optimizer_steps"] for r in rows if "l1" in r]
     fig, (a, b) = subplots(1, 2, figsize=(10, 3.5))
     a.plot(steps, [r["l1"] for r in rows if "l1" in r])
     a.set(xlabel="training step", ylabel="L1 (normalised)", title="reconstruction")

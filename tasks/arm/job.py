@@ -1,9 +1,10 @@
 """`mjxlab train configs/act_arm.yaml`: scripted demos in the MJX arm -> ACT -> evaluation.
 
-train: generate (or load) demonstrations, fit the normaliser, then run jitted chunks of
-`log_every` optimiser steps (lax.scan), logging L1/KL after each chunk and checkpointing the
-whole learner state (orbax) so a run resumes where it stopped. evaluate: replay error, closed-
-loop success by zone and gripper rule at the configured control rate, and the plots.
+train: generate (or load) demonstrations, fit the normaliser, then train on the host loop
+(`mjxlab.run.loop.run_loop`): jitted chunks of `log_every` optimiser steps (lax.scan), a metrics
+row of L1/KL per chunk in optimiser steps, orbax checkpoints of the whole learner so a run
+resumes where it stopped. evaluate: replay error, closed-loop success by zone and gripper rule
+at the configured control rate, and the plots.
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -20,10 +20,12 @@ import numpy as np
 import optax
 from flax import struct
 
+from mjxlab import jobs
 from mjxlab.bc.act import ACT, ACTConfig, Normalizer, init_variables, load_torchvision_resnet18, loss_fn, param_count
 from mjxlab.config import ConfigError
-from mjxlab.run.checkpoint import Checkpointer
-from mjxlab.run.rundir import MetricsLogger, RunDir
+from mjxlab.run import loop as loop_lib
+from mjxlab.run.checkpoint import restore_checkpoint
+from mjxlab.run.rundir import RunDir
 
 from . import demos as demos_lib
 from . import evaluate as eval_lib
@@ -50,10 +52,12 @@ class TrainConfig:
     backbone_lr: float = 1e-5
     weight_decay: float = 1e-4
     grad_clip: float = 10.0
-    log_every: int = 100  # optimiser steps per jitted chunk
-    checkpoint_every: int = 5000
+    log_every: int = 100  # optimiser steps per jitted chunk (one metrics row each)
+    checkpoint_every: int = 5000  # optimiser steps (rounded to whole chunks)
     seed: int = 0
     pretrained_backbone: str = ""  # a local torchvision resnet18 state dict as .npz
+    time_limit_s: float = 0.0  # stop (checkpoint, plots as at the end) after the chunk that passes it; 0: none
+    progress_bar: bool = True
 
 
 @dataclass(frozen=True)
@@ -65,6 +69,11 @@ class EvalConfig:
     replay_episodes: int = 50
     batch: int = 64
     seed: int = 1
+
+
+EvalRequest = jobs.overrides_request(
+    "EvalRequest", EvalConfig, module=__name__,
+    doc="`mjxlab eval RUN` of an act_arm run: replay error and closed-loop success by zone; an option left out keeps the run's eval.*")
 
 
 @dataclass(frozen=True)
@@ -188,64 +197,74 @@ def train(cfg: Config, run: RunDir, resume: bool = False) -> dict:
         demo_info["scripted_success"] = float(data_np.pop("scripted_success"))
     norm = Normalizer.fit_episodes(data_np)
     data = {k: jnp.asarray(data_np[k]) for k in ("image", "state", "action", "length")}
-
-    model = ACT(cfg.model)
-    tx = make_optimizer(cfg.train)
-    learner = init_learner(cfg, model, tx)
-    n_params = param_count(learner.params)
-    print(f"ACT: {n_params / 1e6:.2f}M parameters (seed: 18.7M); {n_eps} episodes, {demo_info['frames']} frames")
-
-    ckpt = Checkpointer(run.checkpoints)
-    if resume and ckpt.latest_step() is not None:
-        learner, meta = ckpt.restore(learner)
-        print(f"resumed at step {int(learner.step)}")
     (run.path / "normalizer.json").write_text(json.dumps({k: v.tolist() for k, v in _norm_tree(norm).items()}))
 
-    chunk_steps = max(1, min(cfg.train.log_every, cfg.train.steps))
-    run_chunk = make_train_chunk(model, tx, cfg.train.batch_size, chunk_steps)
-    logger = MetricsLogger(run)
-    metrics = {}
-    t_train = time.time()
-    start_step = int(learner.step)
-    try:
-        while int(learner.step) < cfg.train.steps:
-            learner, metrics = run_chunk(learner, data, norm)
-            step = int(learner.step)
-            metrics = {k: float(v) for k, v in metrics.items()}
-            rate = (step - start_step) / (time.time() - t_train)
-            logger.log(step, {**metrics, "step": step, "steps_per_s": rate})
-            print(f"step {step}: loss {metrics['loss']:.4f}  l1 {metrics['l1']:.4f}  kl {metrics['kl']:.2e}  ({rate:.1f} steps/s)")
-            if step % cfg.train.checkpoint_every < chunk_steps or step >= cfg.train.steps:
-                ckpt.save(step, learner, {"step": step, "params": n_params})
-    finally:
-        logger.close()
-        ckpt.close()
-    eval_lib.plot_losses(run.read_metrics(), run.plots / "losses.png")
-    return {"step": int(learner.step), "params": n_params, "train_seconds": time.time() - t_train, **demo_info, **metrics}
-
-
-def load_policy(run: RunDir, checkpoint: int | None = None) -> tuple[Config, ACT, dict, Normalizer]:
-    """The trained model of a run at its latest (or the given) checkpoint step:
-    (config, module, variables, normaliser)."""
-    cfg = run.load_config()
     model = ACT(cfg.model)
     tx = make_optimizer(cfg.train)
-    # shapes only: the restore overwrites every value, so tracing the init is enough (no compile)
+    trainable, n_params = make_trainable(cfg, model, tx, data, norm)
+    print(f"ACT: {n_params / 1e6:.2f}M parameters (seed: 18.7M); {n_eps} episodes, {demo_info['frames']} frames")
+    learner, summary = loop_lib.run_loop(trainable, loop_config(cfg), run, resume=resume, meta={"params": n_params})
+    eval_lib.plot_losses(run.read_metrics(), run.plots / "losses.png")
+    return {**summary, "step": int(learner.step), "params": n_params, **demo_info}
+
+
+def loop_config(cfg: Config) -> loop_lib.LoopConfig:
+    """The host loop's settings: no periodic evaluation (closed-loop trials are `mjxlab eval`'s)."""
+    t = cfg.train
+    return loop_lib.LoopConfig(eval_every_chunks=0, checkpoint_every_chunks=max(1, t.checkpoint_every // chunk_steps(cfg)),
+                               progress_bar=t.progress_bar, time_limit_s=t.time_limit_s)
+
+
+def chunk_steps(cfg: Config) -> int:
+    return max(1, min(cfg.train.log_every, cfg.train.steps))
+
+
+def make_trainable(cfg: Config, model: ACT, tx: optax.GradientTransformation, data: dict, norm: Normalizer) -> tuple[loop_lib.Trainable, int]:
+    """(what the host loop trains, parameter count): chunks of optimiser steps on `data`."""
+    run_chunk = make_train_chunk(model, tx, cfg.train.batch_size, chunk_steps(cfg))
+    learner = init_learner(cfg, model, tx)
+    trainable = loop_lib.Trainable(
+        init=lambda: learner,
+        chunk=lambda state: run_chunk(state, data, norm),
+        steps=lambda state: int(state.step),
+        total_steps=cfg.train.steps,
+        chunk_steps=chunk_steps(cfg),
+        step_unit="optimizer_steps",
+        checkpoint_tree=lambda state: state,
+        restore=lambda state, tree: jax.tree.map(jnp.asarray, tree),
+        advice="Lower train.lr / train.backbone_lr or train.grad_clip.",
+    )
+    return trainable, param_count(learner.params)
+
+
+def load_policy(run: RunDir, checkpoint: str | int | None = "last") -> tuple[Config, ACT, dict, Normalizer]:
+    """The trained model of a run at a checkpoint (last | STEP): (config, module, variables, normaliser)."""
+    cfg = run.load_config()
+    model = ACT(cfg.model)
+    learner, _ = restore_checkpoint(run.checkpoints, learner_template(cfg, model), checkpoint)
+    return cfg, model, {"params": learner.params, "batch_stats": learner.batch_stats}, load_normalizer(run)
+
+
+def learner_template(cfg: Config, model: ACT) -> Learner:
+    """The learner's shapes: the restore overwrites every value, so tracing the init is enough (no compile)."""
     no_download = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, pretrained_backbone=""))
-    template = jax.eval_shape(lambda: init_learner(no_download, model, tx))
-    ckpt = Checkpointer(run.checkpoints)
-    learner, _ = ckpt.restore(template, step=checkpoint)
-    ckpt.close()
+    return jax.eval_shape(lambda: init_learner(no_download, model, make_optimizer(cfg.train)))
+
+
+def load_normalizer(run: RunDir) -> Normalizer:
     n = json.loads((run.path / "normalizer.json").read_text())
-    norm = Normalizer(**{k: jnp.asarray(v, jnp.float32) for k, v in n.items()})
-    return cfg, model, {"params": learner.params, "batch_stats": learner.batch_stats}, norm
+    return Normalizer(**{k: jnp.asarray(v, jnp.float32) for k, v in n.items()})
 
 
-def evaluate(run: RunDir, **opts) -> dict:
+def evaluate(run: RunDir, request: EvalRequest = EvalRequest(), state: Learner | None = None) -> dict:
     """Replay error, closed-loop success by zone x gripper rule, plots; written to <run>/eval.
-    Options override `eval.*` keys (e.g. trials_per_zone=10, control_hz=6)."""
-    cfg, model, variables, norm = load_policy(run)
-    ec = dataclasses.replace(cfg.eval, **{k: (tuple(v) if isinstance(v, list) else v) for k, v in opts.items()})
+    `state`: a learner in memory instead of the request's checkpoint."""
+    if state is None:
+        cfg, model, variables, norm = load_policy(run, request.checkpoint)
+    else:
+        cfg = run.load_config()
+        model, variables, norm = ACT(cfg.model), {"params": state.params, "batch_stats": state.batch_stats}, load_normalizer(run)
+    ec = jobs.apply_overrides(cfg.eval, request)
     if (run.path / "episodes").exists():
         data = demos_lib.read_episodes(run.path / "episodes", cfg.model.image_height, cfg.model.image_width, ec.replay_episodes)
     else:

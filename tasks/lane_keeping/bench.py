@@ -128,10 +128,10 @@ def side_by_side(cfg) -> dict:
     env, _, _ = job.make_evaluator(cfg, cfg.eval.seeds)
     policy_net = peer["net_cls"](2)
 
-    def policy(params, obs):
-        return jnp.tanh(policy_net.apply(params, obs)[:, 0])
+    def policy(params, obs):  # brax's tanh-Normal: the first half of its outputs is the mean
+        return jnp.tanh(policy_net.apply(params, obs)[:, :1])
 
-    rollout = eval_lib.make_rollout(env, policy, cfg.eval.seeds, cfg.eval.max_steps, cfg.eval.trajectory_stride, 90.0)
+    rollout = eval_lib.make_rollout(env, policy, cfg.eval.seeds, cfg.eval.max_steps, cfg.eval.trajectory_stride)
     episodes = jax.device_get(jax.jit(rollout)(peer["params"][1], jax.random.PRNGKey(12345)))
     brax_eval = eval_lib.summarize(episodes, env)
     theirs = {"wall_clock_s": peer["wall_clock_s"], "env_steps_per_s": peer["env_steps_per_s"],

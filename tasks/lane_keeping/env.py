@@ -1,9 +1,12 @@
 """Lane keeping from pixels: a brax `Env` over MJX (or kinematic) physics and a JAX camera.
 
 Observation: the EyeBot camera, float32 [1, 120, 160] in [0, 1] (8-bit levels). Action: tanh(u)
-in [-1, 1]; the executed RoBIOS command is `VWSetSpeed(150, int(limit * tanh u))`, with the
-limit (deg/s) read from `state.info["steer_limit_deg"]` so the trainer's schedule reaches the
-reward's steering cost. Reward, progress and termination are the seed's (`lanesim.rules`).
+in [-1, 1]; the executed RoBIOS command is `VWSetSpeed(150, int(limit * tanh u))`. The limit
+(deg/s) is the env's curriculum: it ramps 45 -> 90 over the first 10% of training (the seed's
+500 "episodes") from the trainer's progress in `state.info["train_progress"]`
+(`mjxlab.envs.TRAIN_PROGRESS`), which is 1.0 (the final limit) unless a trainer writes it, so
+evaluation and export drive at `steer_limit_end_deg`. The limit also scales the reward's steering
+cost. Reward, progress and termination are the seed's (`lanesim.rules`).
 
 The env splits `step` into `advance` (physics + rules) and `observe` (render), so
 `mjxlab.envs.AutoReset` can respawn finished robots before rendering: one render per step.
@@ -11,6 +14,7 @@ The env splits `step` into `advance` (physics + rules) and `observe` (render), s
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,7 +22,8 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import State
 
-from mjxlab.envs import PixelEnv
+from mjxlab.envs import TRAIN_PROGRESS, PixelEnv
+from mjxlab.rl.ppo import linear_schedule
 from mjxlab_deploy.lanesim import rules
 from mjxlab_deploy.lanesim.camera import CameraSpec
 from mjxlab_deploy.lanesim.kinematics import wheel_speeds
@@ -39,6 +44,12 @@ class LaneEnvConfig:
     texel_mm: float = 5.0
     spawn_jitter_mm: float = 0.0
     spawn_jitter_deg: float = 0.0
+    # The steering-limit curriculum on training progress p in [0, 1]. The seed ramps over 500
+    # "episodes" of a counter that advances once per PPO update (<= 512 steps): about 10% of its
+    # ~5000-update runs.
+    steer_limit_start_deg: float = 45.0
+    steer_limit_end_deg: float = 90.0
+    steer_limit_ramp_end: float = 0.10
     camera: CameraSpec = field(default_factory=CameraSpec)
     randomization: DomainRandomization = field(default_factory=DomainRandomization)
 
@@ -100,7 +111,7 @@ class LaneKeepingEnv(PixelEnv):
             spawn=jnp.asarray(spawn_index, jnp.int32),
             params=params,
             queue=jnp.zeros((self.queue_len, 2)),
-            steer_limit_deg=jnp.asarray(90.0, jnp.float32),  # strong types: a weak leaf would recompile the update
+            **{TRAIN_PROGRESS: jnp.asarray(1.0, jnp.float32)},  # strong types: a weak leaf would recompile the update
             noise_seed=jax.random.bits(noise_rng, (), jnp.uint32),
             frame=jnp.zeros((), jnp.uint32),
             episode_return=jnp.zeros(()),
@@ -110,7 +121,8 @@ class LaneKeepingEnv(PixelEnv):
             rng=rng,
         )
         metrics = dict(progress=(1.0 / num_boxes).astype(jnp.float32), lap_complete=jnp.zeros(()), stuck=jnp.zeros(()),
-                       departed=jnp.zeros(()), episode_return=jnp.zeros(()), episode_length=jnp.zeros(()))
+                       departed=jnp.zeros(()), episode_return=jnp.zeros(()), episode_length=jnp.zeros(()),
+                       steer_limit_deg=jnp.asarray(self.cfg.steer_limit_end_deg, jnp.float32))
         pipeline_state = self.robot.init(x, y, yaw, params["friction"])
         obs = jnp.zeros(self.observation_size)
         return State(pipeline_state=pipeline_state, obs=obs, reward=jnp.zeros(()), done=jnp.zeros(()), metrics=metrics, info=info)
@@ -118,7 +130,7 @@ class LaneKeepingEnv(PixelEnv):
     # --- physics + rules
     def advance(self, state: State, action: jax.Array) -> State:
         info = state.info
-        limit = info["steer_limit_deg"]
+        limit = self.steering_limit(info[TRAIN_PROGRESS])
         steer = steer_command(jnp, action[0], limit, self.cfg.quantize_command)
         command = jnp.stack([jnp.asarray(self.cfg.forward_speed_mm_s, jnp.float32), steer])
         queue = jnp.concatenate([command[None], info["queue"][:-1]], axis=0)
@@ -137,11 +149,17 @@ class LaneKeepingEnv(PixelEnv):
             departed=r_info["departed"].astype(jnp.float32),
             episode_return=episode_return,
             episode_length=rs["step"].astype(jnp.float32),
+            steer_limit_deg=limit,
         )
         info = {**info, "rules": rs, "queue": queue, "episode_return": episode_return, "frame": info["frame"] + 1,
                 "failure_box": r_info["failure_box"], "in_intersection": r_info["in_intersection"],
                 "outside": r_info["outside"]}
         return state.replace(pipeline_state=pipeline_state, reward=reward, done=done.astype(jnp.float32), metrics=metrics, info=info)
+
+    def steering_limit(self, progress: jax.Array) -> jax.Array:
+        """deg/s at training progress p (the curriculum; p = 1 after training)."""
+        c = self.cfg
+        return linear_schedule(c.steer_limit_start_deg, c.steer_limit_end_deg, c.steer_limit_ramp_end, progress)
 
     # --- camera
     def observe(self, state: State) -> jax.Array:
@@ -161,6 +179,9 @@ class LaneKeepingEnv(PixelEnv):
         return self.robot.pose(state.pipeline_state)
 
 
+@functools.lru_cache(maxsize=8)
 def make_env(cfg: LaneEnvConfig, max_steps: int | None = None) -> LaneKeepingEnv:
+    """The env of a config, built once per process (rasterising the track's texture pyramid is
+    the slow part; training, evaluation, restore and export of one run share it)."""
     return LaneKeepingEnv(cfg, max_steps)
 

@@ -18,7 +18,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxlab.rl.ppo import normalize_obs
 from mjxlab.run.plots import subplots
 from mjxlab_deploy.lanesim import rules
 from mjxlab_deploy.lanesim.world import DomainRandomization
@@ -33,10 +32,13 @@ class EvalConfig:
     randomization: bool = True  # evaluate under the training env's domain randomisation
     periodic_seeds: int = 1  # repeats used by the evaluations during training
     trajectory_stride: int = 5
-    video_steps: int = 300
+    video_steps: int = 0  # frames of the rollout GIF; 0: the whole episode (a lap, or until it ends, at most max_steps)
 
 
-PolicyFn = Callable[[Any, jax.Array], jax.Array]  # (policy params, obs [B,1,H,W]) -> tanh(u) [B]
+GIF_FRAME_MS = 100  # one frame per control period: the GIF plays in real time
+
+
+PolicyFn = Callable[[Any, jax.Array], jax.Array]  # (policy params, obs [B,1,H,W]) -> tanh(mu) [B, 1] (`ppo.PolicyHead.deterministic`)
 
 
 def eval_env_config(env_cfg: LaneEnvConfig, eval_cfg: EvalConfig, track: str | None = None) -> LaneEnvConfig:
@@ -44,20 +46,20 @@ def eval_env_config(env_cfg: LaneEnvConfig, eval_cfg: EvalConfig, track: str | N
     return replace(cfg, track=track) if track else cfg
 
 
-def make_rollout(env: LaneKeepingEnv, policy: PolicyFn, repeats: int, max_steps: int, stride: int, steer_limit_deg: float):
-    """A jittable `rollout(policy_params, rng) -> per-episode arrays` over spawns x repeats."""
+def make_rollout(env: LaneKeepingEnv, policy: PolicyFn, repeats: int, max_steps: int, stride: int):
+    """A jittable `rollout(policy_params, rng) -> per-episode arrays` over spawns x repeats, at the
+    env's final steering limit (no trainer writes its curriculum progress here)."""
     spawn_index = jnp.tile(jnp.arange(env.num_spawns), repeats)
     num = spawn_index.shape[0]
 
     def rollout(policy_params, rng):
         rngs = jax.random.split(rng, num)
         state = jax.vmap(lambda r, s: env.reset_at(r, s))(rngs, spawn_index)
-        state = state.replace(info={**state.info, "steer_limit_deg": jnp.full((num,), steer_limit_deg)})
 
         def step(carry, t):
             state, finished, departures = carry
             action = policy(policy_params, state.obs)
-            new = jax.vmap(env.step)(state, action[:, None])
+            new = jax.vmap(env.step)(state, action)
             keep_old = lambda old, nw: jnp.where(finished.reshape((-1,) + (1,) * (nw.ndim - 1)), old, nw)  # noqa: E731
             new = jax.tree.map(keep_old, state, new)
             departures = departures + (new.info["outside"] & ~state.info["outside"] & ~finished)
@@ -85,17 +87,6 @@ def make_rollout(env: LaneKeepingEnv, policy: PolicyFn, repeats: int, max_steps:
         )
 
     return rollout
-
-
-def make_policy(network, normalize: bool) -> PolicyFn:
-    """The deterministic policy: tanh(mu) of the network, after the training obs normalisation."""
-
-    def policy(policy_params, obs):
-        params, obs_stats = policy_params
-        mu, _, _ = network.apply(params, normalize_obs(obs, obs_stats, normalize))
-        return jnp.tanh(mu)
-
-    return policy
 
 
 def segment_boxes(env: LaneKeepingEnv) -> dict[str, list[tuple[int, int, int]]]:
@@ -167,6 +158,10 @@ def plot_failure_histogram(summary: dict, lanes: list[str], path: Path) -> None:
         hist = np.asarray(summary[f"{lane}/failure_histogram"], dtype=float)
         total = max(1.0, summary["episodes"] / len(lanes))
         ax.bar(np.arange(len(hist)), 100 * hist / total, color="tab:red")
+        ax.set_xlim(-0.5, len(hist) - 0.5)
+        if not hist.any():
+            ax.set_ylim(0, 100)
+            ax.text(0.5, 0.5, "no failures", transform=ax.transAxes, ha="center", va="center", fontsize=14, color="tab:green")
         ax.set_ylabel("% episodes failed")
         ax.set_title(f"{lane} lane: failures by box (lap completion {100 * summary[f'{lane}/lap_completion_rate']:.0f}%)")
     axes[-1, 0].set_xlabel("box id")
@@ -186,40 +181,41 @@ def plot_trajectories(env: LaneKeepingEnv, episodes: dict, path: Path) -> None:
     for i in range(len(traj)):
         ax.plot(traj[i, :, 0], traj[i, :, 1], lw=0.8, color="tab:green" if lap[i] else "tab:orange", alpha=0.7)
         ax.plot(traj[i, -1, 0], traj[i, -1, 1], "x", color="tab:red", ms=4) if not lap[i] else None
-    ax.set_title("evaluation trajectories (green: lap completed)")
+    ax.set_title("evaluation trajectories (green: lap completed; orange: no lap, ending at the red x)", fontsize=10)
     ax.set_xlabel("x [mm]")
     ax.set_ylabel("y [mm]")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
 
-def write_video(env: LaneKeepingEnv, policy: PolicyFn, policy_params, steps: int, path: Path, spawn: int = 0) -> None:
-    """A short rollout: top-down crop of the floor (robot centred) beside the camera frame."""
+def write_video(env: LaneKeepingEnv, policy: PolicyFn, policy_params, steps: int, path: Path, spawn: int = 0) -> int:
+    """A rollout from `spawn` of up to `steps` control periods, cut where the episode ends (a lap,
+    or a termination): top-down crop of the floor (robot centred) beside the camera frame, one
+    frame per period at GIF_FRAME_MS. Returns the number of frames."""
     import imageio.v2 as imageio
 
     def run(rng):
         state = env.reset_at(rng, jnp.asarray(spawn))
-        state = state.replace(info={**state.info, "steer_limit_deg": jnp.asarray(90.0)})
 
         def step(s, _):
-            a = policy(policy_params, s.obs[None])[0]
-            n = env.step(s, a[None])
+            n = env.step(s, policy(policy_params, s.obs[None])[0])
             x, y, yaw = env.pose(s)
-            return n, (s.obs[0], jnp.stack([x, y, yaw]))
+            return n, (s.obs[0], jnp.stack([x, y, yaw]), n.done)
 
         return jax.lax.scan(step, state, None, steps)[1]
 
-    frames, poses = jax.jit(run)(jax.random.PRNGKey(0))
-    frames, poses = np.asarray(frames), np.asarray(poses)
+    frames, poses, done = (np.asarray(a) for a in jax.jit(run)(jax.random.PRNGKey(0)))
+    ended = np.flatnonzero(done > 0)
+    length = int(ended[0]) + 1 if len(ended) else len(frames)  # through the step that ended it
     tex = env.world.camera.texture
     level = tex.levels[1]
     scale = tex.texel * 2
     half = 80
+    padded = np.pad(level, half, constant_values=tex.background)
     out = []
-    for frame, (x, y, yaw) in zip(frames, poses):
+    for frame, (x, y, yaw) in zip(frames[:length], poses[:length]):
         j = int((x - tex.origin[0]) / scale)
         i = int((y - tex.origin[1]) / scale)
-        padded = np.pad(level, half, constant_values=tex.background)
         crop = padded[i : i + 2 * half, j : j + 2 * half][::-1].copy()
         for r in range(8):
             cx = int(half + np.cos(yaw) * r)
@@ -228,7 +224,9 @@ def write_video(env: LaneKeepingEnv, policy: PolicyFn, policy_params, steps: int
         cam = np.repeat(np.repeat(frame, 160 // frame.shape[1], axis=1), 120 // frame.shape[0], axis=0) if frame.shape[1] < 160 else frame
         cam = np.pad(cam, ((0, 2 * half - cam.shape[0]), (0, 0)), constant_values=0.0)
         out.append((np.concatenate([crop, np.ones((2 * half, 2)), cam], axis=1) * 255).astype(np.uint8))
-    imageio.mimsave(path, out, duration=0.1, loop=0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimsave(path, out, duration=GIF_FRAME_MS, loop=0)  # pillow's GIF writer: milliseconds per frame
+    return len(out)
 
 
 def write_report(summary: dict, episodes: dict, env: LaneKeepingEnv, out_dir: Path, tag: str = "eval") -> None:

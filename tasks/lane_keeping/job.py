@@ -14,15 +14,16 @@ import numpy as np
 from mjxlab import config as config_lib
 from mjxlab import parallel
 from mjxlab.envs import wrap_for_training
+from mjxlab.jobs import option
 from mjxlab.nets.actor_critic import ActorCritic, NetworkConfig
 from mjxlab.rl import ppo as ppo_lib
 from mjxlab.run import loop as loop_lib
 from mjxlab.run import plots
-from mjxlab.run.checkpoint import Checkpointer
+from mjxlab.run.checkpoint import BEST, Checkpointer, parse_selector
 from mjxlab.run.rundir import RunDir
 
 from . import evaluate as eval_lib
-from .env import LaneEnvConfig, LaneKeepingEnv
+from .env import LaneEnvConfig, LaneKeepingEnv, make_env
 
 
 @dataclass(frozen=True)
@@ -38,17 +39,33 @@ class Config:
     env: LaneEnvConfig = field(default_factory=LaneEnvConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     ppo: ppo_lib.PPOConfig = field(default_factory=ppo_lib.PPOConfig)
-    loop: loop_lib.LoopConfig = field(default_factory=loop_lib.LoopConfig)
+    # keeps checkpoints/best, the checkpoint of the best periodic evaluation (`--checkpoint best`)
+    loop: loop_lib.LoopConfig = field(default_factory=lambda: loop_lib.LoopConfig(best_metric="eval/progress_median"))
     eval: eval_lib.EvalConfig = field(default_factory=eval_lib.EvalConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
 
 
+@dataclass(frozen=True)
+class EvalRequest:
+    """`mjxlab eval RUN` of a lane_keeping run: every trained seed over the spawn catalogue."""
+
+    track: str = option("", "another track file (default: the run's track)")
+    seeds: int = option(0, "repeats of the spawn catalogue (0: the run's eval.seeds)")
+    video: bool = option(True, "write a rollout GIF of seed 0")
+    checkpoint: str = option("last", "last, best or a step number")
+
+
 def build_network(cfg: Config) -> ActorCritic:
-    return ActorCritic.from_config(cfg.network, cfg.ppo.std_init)
+    return ActorCritic.from_config(cfg.network, action_size=1, std_init=cfg.ppo.std_init)
+
+
+def policy_head(cfg: Config) -> ppo_lib.PolicyHead:
+    """The policy as evaluation, video and export apply it (the trainer's own `PPO.policy`)."""
+    return ppo_lib.PolicyHead(build_network(cfg), cfg.ppo.normalize_observations)
 
 
 def build_ppo(cfg: Config) -> tuple[LaneKeepingEnv, ppo_lib.PPO]:
-    env = LaneKeepingEnv(cfg.env)
+    env = make_env(cfg.env)
     return env, ppo_lib.make_train(cfg.ppo, wrap_for_training(env), build_network(cfg))
 
 
@@ -58,9 +75,9 @@ def policy_params(state: ppo_lib.TrainState) -> tuple:
 
 def make_evaluator(cfg: Config, repeats: int, track: str | None = None):
     """A jitted evaluation over spawns x repeats, vmapped over trained seeds."""
-    env = LaneKeepingEnv(eval_lib.eval_env_config(cfg.env, cfg.eval, track), max_steps=cfg.eval.max_steps)
-    policy = eval_lib.make_policy(build_network(cfg), cfg.ppo.normalize_observations)
-    rollout = eval_lib.make_rollout(env, policy, repeats, cfg.eval.max_steps, cfg.eval.trajectory_stride, cfg.ppo.limit_end_deg)
+    env = make_env(eval_lib.eval_env_config(cfg.env, cfg.eval, track), max_steps=cfg.eval.max_steps)
+    policy = policy_head(cfg).deterministic
+    rollout = eval_lib.make_rollout(env, policy, repeats, cfg.eval.max_steps, cfg.eval.trajectory_stride)
     return env, policy, jax.jit(jax.vmap(rollout))
 
 
@@ -84,23 +101,26 @@ def train(cfg: Config, run: RunDir, resume: bool = False) -> dict:
         }
 
     meta = {"config_hash": config_lib.config_hash(cfg)}
-    state, summary = loop_lib.train_ppo(ppo, cfg.loop, run, periodic_eval, resume=resume, meta=meta)
+    state, summary = loop_lib.train_ppo(ppo, cfg.loop, run, periodic_eval, resume=resume, meta=meta,
+                                        requested_env_steps=cfg.ppo.total_env_steps)
     state = state.replace(params=parallel.host_readable(state.params), obs_stats=parallel.host_readable(state.obs_stats))
     if not parallel.is_primary():
         return summary  # several hosts: the first writes the plots, the evaluation and the export
-    plots.learning_curves(run)
-    summary["final_eval"] = evaluate(run, state=state, cfg=cfg)
-    if cfg.export.on_finish:
-        from mjxlab.export import lane as lane_export
+    print("plots: " + ", ".join(str(p) for p in plots.learning_curves(run)), flush=True)
+    final = make_evaluator(cfg, cfg.eval.seeds)  # compiled once for both evaluations
+    summary["final_eval"] = evaluate(run, state=state, cfg=cfg, step=summary.get("env_steps"), evaluator=final)
+    best = checkpoint_meta(run, "best")
+    if best.get("env_steps") is not None and best["env_steps"] != summary.get("env_steps"):
+        summary["final_eval_best"] = evaluate(run, EvalRequest(checkpoint="best"), cfg=cfg, evaluator=final)
+    elif best:
+        print(f"best checkpoint = the last one ({best.get('best_metric')} {best.get('best_value', float('nan')):.3g})")
+        summary["final_eval_best"] = {**summary["final_eval"], "checkpoint": "best", "same_as_last": True}
+    return summary  # `mjxlab.jobs.train` then exports (export.on_finish) and writes summary.json
 
-        summary["export"] = lane_export.export_run(run, out=run.export / "policy.onnx", opset=cfg.export.opset,
-                                                   parity_observations=cfg.export.parity_observations)
-    (run.path / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
-    return summary
 
-
-def restore_policy(run: RunDir, cfg: Config, seed_index: int = 0, checkpoint: int | None = None) -> tuple:
-    """(params, obs_stats) of one trained seed from the run's latest (or a given) checkpoint."""
+def restore_policies(run: RunDir, cfg: Config, checkpoint: int | str | None = "last") -> tuple:
+    """(params, obs_stats) of every trained seed, stacked [seeds, ...], from the run's checkpoint
+    `checkpoint` (last | best | STEP): one restore for all seeds."""
     _, ppo = build_ppo(cfg)
     shapes = jax.eval_shape(jax.vmap(ppo.init), loop_lib.seed_keys(cfg.loop.seed, cfg.loop.num_seeds))
     ckpt = Checkpointer(run.checkpoints)
@@ -108,36 +128,89 @@ def restore_policy(run: RunDir, cfg: Config, seed_index: int = 0, checkpoint: in
         restored, _ = ckpt.restore(loop_lib.learner_state(shapes), step=checkpoint)
     finally:
         ckpt.close()
-    return jax.tree.map(lambda a: jnp.asarray(a)[seed_index], (restored["params"], restored["obs_stats"]))
+    return jax.tree.map(jnp.asarray, (restored["params"], restored["obs_stats"]))
 
 
-def evaluate(run: RunDir, state: ppo_lib.TrainState | None = None, cfg: Config | None = None, track: str | None = None,
-             seeds: int | None = None, video: bool = True) -> dict:
-    """Full evaluation of every trained seed; writes eval/*.json and plots; returns the summary."""
+def restore_policy(run: RunDir, cfg: Config, seed_index: int = 0, checkpoint: int | str | None = "last") -> tuple:
+    """(params, obs_stats) of one trained seed (see `restore_policies`)."""
+    return jax.tree.map(lambda a: a[seed_index], restore_policies(run, cfg, checkpoint))
+
+
+def checkpoint_meta(run: RunDir, which: str = "last") -> dict:
+    """The metadata saved beside checkpoint `which` (last | best | STEP): its env_steps, and for
+    best the metric and value it was kept for; {} when there is none."""
+    selector = parse_selector(which)
+    if not (run.checkpoints / BEST if selector == BEST else run.checkpoints).is_dir():
+        return {}  # (not created here by opening it)
+    ckpt = Checkpointer(run.checkpoints / BEST if selector == BEST else run.checkpoints)
+    try:
+        step = ckpt.latest_step() if selector in ("last", BEST) else int(selector)
+        return ckpt.meta(step) if step is not None and step in ckpt.steps() else {}
+    finally:
+        ckpt.close()
+
+
+def headline(summary: dict) -> str:
+    """One line of the figures that matter: median progress, laps, intersection and crosswalk."""
+    laps = round(summary["lap_completion_rate"] * summary["episodes"])
+    lo, hi = summary["progress_iqr"]
+    parts = [f"progress median {summary['progress_median']:.3f} (IQR {lo:.2f}-{hi:.2f})", f"laps {laps}/{summary['episodes']}"]
+    for name in ("intersection", "crosswalk"):
+        rate = summary.get(f"segment/{name}_success_rate")
+        if rate is not None and np.isfinite(rate):
+            parts.append(f"{name} {100 * rate:.0f}% of {summary[f'segment/{name}_attempts']}")
+    return ", ".join(parts)
+
+
+def evaluate(run: RunDir, request: EvalRequest = EvalRequest(), state: ppo_lib.TrainState | None = None,
+             cfg: Config | None = None, step: int | None = None, evaluator: tuple | None = None) -> dict:
+    """Full evaluation of every trained seed: of `state` (the last checkpoint's, at env steps
+    `step`, at the end of training) or else of the request's checkpoint.
+
+    Writes eval/<checkpoint>-<track>/ (`summary.json` pooled over seeds; per seed `seedI.json`,
+    `seedI_episodes.json`, the failure histogram and trajectory plots; `rollout_seed0.gif`), so
+    that evaluating another checkpoint or track never overwrites an earlier evaluation, prints what
+    it evaluated and where it wrote, and returns the pooled summary. `evaluator` (from
+    `make_evaluator` with the same config and track) saves a recompilation.
+    """
     cfg = cfg or run.load_config()
-    if seeds is not None:
-        cfg = replace(cfg, eval=replace(cfg.eval, seeds=seeds))
-    env, policy, rollout = make_evaluator(cfg, cfg.eval.seeds, track)
+    if request.seeds:
+        cfg = replace(cfg, eval=replace(cfg.eval, seeds=request.seeds))
+    track = request.track or None
+    which = "last" if state is not None else parse_selector(request.checkpoint)
+    env, policy, rollout = evaluator or make_evaluator(cfg, cfg.eval.seeds, track)
     if state is not None:
         params = policy_params(state)
     else:
-        params = jax.tree.map(lambda *xs: jnp.stack(xs), *[restore_policy(run, cfg, i) for i in range(cfg.loop.num_seeds)])
+        params = restore_policies(run, cfg, checkpoint=which)
+        step = checkpoint_meta(run, which).get("env_steps")
     num_seeds = jax.tree.leaves(params)[0].shape[0]
+    track_name = Path(str(env.world.track.source)).stem
+    out = run.eval / (f"{which}-{track_name}" + (f"-x{request.seeds}" if request.seeds else ""))
+    at = f" (env_steps {step:,})" if isinstance(step, int) else ""
+    print(f"evaluating checkpoint {which}{at} on track {track_name}: {env.num_spawns} spawns x {cfg.eval.seeds} repeat(s) x "
+          f"{num_seeds} seed(s), deterministic policy, up to {cfg.eval.max_steps} steps ...", flush=True)
     episodes = jax.device_get(rollout(params, jax.random.split(jax.random.PRNGKey(12345), num_seeds)))
-    tag = "eval" if track is None else f"eval_{Path(track).stem}"
     per_seed = []
     for i in range(num_seeds):
         one = {k: v[i] for k, v in episodes.items()}
         summary = eval_lib.summarize(one, env)
         per_seed.append(summary)
-        eval_lib.write_report(summary, one, env, run.eval, tag=f"{tag}_seed{i}" if num_seeds > 1 else tag)
+        eval_lib.write_report(summary, one, env, out, tag=f"seed{i}")
     pooled = {k: np.concatenate([v[i] for i in range(num_seeds)]) for k, v in episodes.items()}
     overall = eval_lib.summarize(pooled, env)
     overall["per_seed_progress_median"] = [s["progress_median"] for s in per_seed]
     overall["per_seed_lap_completion_rate"] = [s["lap_completion_rate"] for s in per_seed]
-    overall["track"] = str(env.world.track.source)
-    (run.eval / f"{tag}_summary.json").write_text(json.dumps(overall, indent=1))
-    if video:
+    overall.update(track=str(env.world.track.source), checkpoint=which, env_steps=step, eval_dir=str(out),
+                   headline=headline(overall))
+    (out / "summary.json").write_text(json.dumps(overall, indent=1))
+    print(f"  {overall['headline']}", flush=True)
+    if request.video:
         one_params = jax.tree.map(lambda a: a[0], params)
-        eval_lib.write_video(env, policy, one_params, cfg.eval.video_steps, run.eval / f"{tag}_rollout.gif")
+        video = out / "rollout_seed0.gif"
+        frames = eval_lib.write_video(env, policy, one_params, cfg.eval.video_steps or cfg.eval.max_steps, video)
+        overall["video"] = str(video)
+        print(f"  video: {frames} frames at {eval_lib.GIF_FRAME_MS} ms (spawn 0, the whole episode)" if not cfg.eval.video_steps
+              else f"  video: {frames} frames at {eval_lib.GIF_FRAME_MS} ms (spawn 0)", flush=True)
+    print(f"  written: {out}/", flush=True)
     return {k: v for k, v in overall.items() if not k.endswith("failure_histogram")}

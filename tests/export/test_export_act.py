@@ -79,10 +79,15 @@ def test_the_cli_finds_the_act_exporter_and_bad_requests_are_named(act_exported)
     from mjxlab.bc.act import ACT
     from mjxlab.export import act as act_export
 
+    from mjxlab import jobs
+    from mjxlab.config import ConfigError
+
     run, cfg, out, _, _ = act_exported
     assert registry.exporter(cfg.task) is act_export
-    with pytest.raises(ValueError, match="fp32 only"):
-        act_export.export_run(run, out=out.with_name("q.onnx"), quantize="int8")
+    with pytest.raises(ConfigError, match="act_arm export takes no --quantize; it takes --out, --opset, --checkpoint"):
+        jobs.build_request(act_export.ExportRequest, ["--out", "q.onnx", "--quantize", "int8"], "act_arm export")
+    with pytest.raises(ConfigError, match=r"--checkpoint 3: no such checkpoint .* kept: 0"):
+        act_export.export(run, act_export.ExportRequest(out=str(out.with_name("c.onnx")), checkpoint="3"))
     with pytest.raises(ValueError, match=r"parity images must be \[N, 3, 48, 64\]"):
         act_export.export_policy(cfg, ACT(cfg.model), {}, None, out.with_name("x.onnx"), np.zeros((2, 48, 64, 3), np.float32),
                                  np.zeros((2, 5), np.float32))

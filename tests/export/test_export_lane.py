@@ -20,7 +20,8 @@ import pytest
 from onnx import TensorProto, helper
 
 from _tiny_export import EVAL_STEPS, OBS_MEAN, OBS_VAR, REPO
-from mjxlab_deploy.policy import ContractError, LanePolicy
+from mjxlab_deploy.contract import ContractError
+from mjxlab_deploy.lane_policy import LanePolicy
 
 LANE_META_KEYS = ("steering_limit_deg", "forward_speed_mm_s", "control_period_ms", "preprocessing",
                   "obs_normalization", "obs_normalization_in_graph", "config_hash", "commit", "contract")
@@ -50,9 +51,12 @@ def test_parity_report_recorded_observations_and_closed_loop(exported):
 
 
 def test_model_is_contract_valid_opset_17(exported):
-    _, _, out, _ = exported
+    _, _, out, report = exported
     model = onnx.load(str(out))
     onnx.checker.check_model(model, full_check=True)
+    # every intermediate value typed: the cause of onnx_ir's "value type for shape [1] is not known" warnings
+    assert all(v.type.WhichOneof("value") for v in model.graph.value_info)
+    assert report["files"] == [str(out), str(out.with_suffix(".parity.json")), report["int8"]["model"]]  # what export names as written
     assert {o.domain or "ai.onnx": o.version for o in model.opset_import}["ai.onnx"] == 17
     (obs,) = model.graph.input
     dims = obs.type.tensor_type.shape.dim
@@ -73,7 +77,7 @@ def test_metadata_props(exported):
     _, cfg, out, _ = exported
     meta = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
     assert set(LANE_META_KEYS) <= set(meta), sorted(set(LANE_META_KEYS) - set(meta))
-    assert float(meta["steering_limit_deg"]) == cfg.ppo.limit_end_deg
+    assert float(meta["steering_limit_deg"]) == cfg.env.steer_limit_end_deg
     assert float(meta["forward_speed_mm_s"]) == cfg.env.forward_speed_mm_s
     assert float(meta["control_period_ms"]) == cfg.env.control_period_ms
     assert meta["preprocessing"] == "gray_u8_div255_nchw" and meta["contract"] == "lane-v1"
@@ -222,8 +226,8 @@ def test_eyebot_sim_completes_episodes_and_matches_mjxlab_eval(exported, tmp_pat
     assert runner_progress == pytest.approx(report["closed_loop"]["onnx_progress"], abs=1e-9)
 
     assert not cfg.eval.randomization and cfg.eval.seeds == 1
-    evaluation = job.evaluate(run, seeds=1, video=False)  # what `mjxlab eval RUN --seeds 1 --no-video` runs
-    per_episode = json.loads((run.eval / "eval_episodes.json").read_text())
+    evaluation = job.evaluate(run, job.EvalRequest(seeds=1, video=False))  # what `mjxlab eval RUN --seeds 1 --no-video` runs
+    per_episode = json.loads((Path(evaluation["eval_dir"]) / "seed0_episodes.json").read_text())
     assert per_episode["spawn"] == list(range(len(episodes)))  # the same catalogue, same order
     print(f"runner mean progress {np.mean(runner_progress):.4f}, mjxlab eval {evaluation['progress_mean']:.4f}")
     assert abs(float(np.mean(runner_progress)) - evaluation["progress_mean"]) <= 0.05, (runner_progress, per_episode["progress"])

@@ -3,7 +3,7 @@ Hungarian matching, InfoNCE, GNN existence masking, material-swap hard negatives
 steps per model, and `mjxlab train` end to end with resume.
 
 The scenes, parameters and compiled updates are shared: the fixtures use the quick config, and
-`job.staged_program` caches one compiled update per (config, phase), so the in-process
+`updates.staged_program` caches one compiled update per (config, phase), so the in-process
 `mjxlab train` of the last test reuses what the training tests compiled.
 """
 
@@ -22,8 +22,9 @@ from mjxlab import cli
 from mjxlab import config as config_lib
 from mjxlab.run.rundir import RunDir, read_jsonl
 from mjxlab.tasks.field_graph import data as data_lib
+from mjxlab.tasks.field_graph import config as fg_config
 from mjxlab.tasks.field_graph import encoder as enc_lib
-from mjxlab.tasks.field_graph import job
+from mjxlab.tasks.field_graph import held_out, job, pipeline, updates
 from mjxlab.tasks.field_graph import text as text_lib
 from mjxlab.tasks.field_graph import vectorizer as vec_lib
 from mjxlab.tasks.tabletop import render
@@ -38,12 +39,12 @@ def cfg():
 
 @pytest.fixture(scope="module")
 def scenes(cfg):
-    return data_lib.make_sampler(cfg.scenes, cfg.train.batch_size)(job.make_key(cfg, 0))
+    return data_lib.make_sampler(cfg.scenes, cfg.train.batch_size)(fg_config.make_key(cfg, 0))
 
 
 @pytest.fixture(scope="module")
 def init(cfg):
-    return job.init_params(cfg, job.make_key(cfg, cfg.train.seed))
+    return pipeline.init_params(cfg, fg_config.make_key(cfg, cfg.train.seed))
 
 
 def test_hungarian_matching_recovers_a_known_permutation(cfg):
@@ -114,7 +115,7 @@ def test_swapped_materials_are_a_hard_negative(cfg, init, scenes):
 
     # the held-out evaluation program (shared with the pipeline test) scores view b against its
     # material-swapped twin: same images, same encoder output, different material beliefs
-    raw = job.make_eval_chunk(cfg)(init, scenes, job.make_key(cfg, 4))
+    raw = held_out.make_eval_chunk(cfg)(init, scenes, fg_config.make_key(cfg, 4))
     s_a, s_b, hard_b = raw["s_a"], raw["s_b"], raw["hard_b"]
     assert np.abs(np.asarray(hard_b) - np.asarray(s_b)).max() > 1e-4  # physics reaches s
     t = cfg.vectorizer.temperature
@@ -127,7 +128,7 @@ def test_swapped_materials_are_a_hard_negative(cfg, init, scenes):
 
 def test_a_field_latent_size_that_disagrees_with_the_encoder_is_refused_by_name():
     with pytest.raises(config_lib.ConfigError, match="field.latent_dim=64 but encoder.latent_dim=16"):
-        job.check(config_lib.load_config(QUICK, ["field.latent_dim=64"]))
+        fg_config.check(config_lib.load_config(QUICK, ["field.latent_dim=64"]))
 
 
 def test_scene_text_round_trips_through_the_generator_vocabulary(scenes):
@@ -140,28 +141,28 @@ def test_scene_text_round_trips_through_the_generator_vocabulary(scenes):
     assert (text_lib.encode("reach the lightest object", 8) == np.asarray(text_lib.instruction(1))).all()
 
 
-@pytest.mark.parametrize("phase", job.STAGED_PHASES)
+@pytest.mark.parametrize("phase", fg_config.STAGED_PHASES)
 def test_each_model_trains_and_its_loss_falls(cfg, init, scenes, phase):
-    tx, update = job.staged_program(cfg, phase)
-    learner = job.new_learner(cfg, init, tx, job.make_key(cfg, 1))
+    tx, update = updates.staged_program(cfg, phase)
+    learner = updates.new_learner(cfg, init, tx, fg_config.make_key(cfg, 1))
     losses = []
     for _ in range(10):  # the same batch every step: the loss must fall
         learner, metrics = update(learner, scenes)
         losses.append(float(metrics["loss"]))
     assert np.isfinite(losses).all(), losses
     assert np.mean(losses[-2:]) < losses[0], losses
-    frozen = [k for k in job.MODEL_KEYS if k not in {"phase1": ("encoder", "field"), "phase2": ("vectorizer",)}.get(phase, ("cross",))]
+    frozen = [k for k in fg_config.MODEL_KEYS if k not in {"phase1": ("encoder", "field"), "phase2": ("vectorizer",)}.get(phase, ("cross",))]
     for k in frozen:  # the other models stay exactly as they were
         jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), learner.params[k], init[k])
 
 
 def test_end_to_end_schedule_has_the_staged_budget_and_freezes_the_encoder_in_refinement(cfg):
-    warm, joint, refine = job.e2e_steps(cfg)
+    warm, joint, refine = fg_config.e2e_steps(cfg)
     t = cfg.train
     assert warm + joint + refine == t.phase1.steps + t.phase2.steps + t.phase3a.steps + t.phase3b.steps
-    segment = [int(job.e2e_segment(cfg, jnp.int32(s))) for s in (0, warm - 1, warm, warm + joint - 1, warm + joint)]
+    segment = [int(updates.e2e_segment(cfg, jnp.int32(s))) for s in (0, warm - 1, warm, warm + joint - 1, warm + joint)]
     assert segment == [0, 0, 1, 1, 2]
-    weights, masks = zip(*(job.e2e_weights(cfg, jnp.int32(k)) for k in range(3)))
+    weights, masks = zip(*(updates.e2e_weights(cfg, jnp.int32(k)) for k in range(3)))
     assert float(weights[0]["action"]) == 0 and float(weights[1]["action"]) > 0 and float(weights[2]["sup"]) == 0
     assert float(masks[0]["cross"]) == 0 and float(masks[2]["encoder"]) == 0 and float(masks[2]["field"]) == 0
     assert all(float(m["vectorizer"]) == 1 for m in masks)  # the action loss reaches it in every phase
@@ -172,13 +173,13 @@ def test_quick_pipeline_trains_every_phase_and_resumes(tmp_path, capsys):
     (run_path,) = list(tmp_path.iterdir())
     run = RunDir(run_path)
     rows = read_jsonl(run.metrics_file)
-    for phase in job.STAGED_PHASES:
+    for phase in fg_config.STAGED_PHASES:
         assert any(f"{phase}/loss" in r for r in rows), phase
         assert any(any(k.startswith(f"{phase}/eval/") for k in r) for r in rows), phase
         assert (run.checkpoints / phase).is_dir() and (run.plots / f"{phase}.png").is_file()
     assert any("phase1/eval/pos_err_cm" in r and "phase3b/eval/task_success" not in r for r in rows)
     done = json.loads((run.path / "phases.json").read_text())["done"]
-    assert list(done) == list(job.STAGED_PHASES)
+    assert list(done) == list(fg_config.STAGED_PHASES)
     final = json.loads((run.path / "final_metrics.json").read_text())["staged"]["final"]
     assert final["expert_success"] == 1.0  # the scripted demonstrator solves its own task
     assert {"pos_err_cm", "contact_f1", "retrieval_acc", "probe_r2_mass", "text_retrieval_acc", "task_success"} <= set(final)
@@ -194,7 +195,8 @@ def test_quick_pipeline_trains_every_phase_and_resumes(tmp_path, capsys):
     (run.path / "phases.json").write_text(json.dumps(log))
     assert cli.main(["train", "--resume", str(run.path)]) == 0
     out = capsys.readouterr().out
-    assert out.count("done before: skipped") == 3 and "[phase3b] resumed at step 40" in out
+    # phase3b's last checkpoint: optimiser steps over all phases (60 + 40 + 40 + 40), its own 40th
+    assert out.count("done before: skipped") == 3 and "phase3b: resumed from" in out and "at optimizer_steps 180 (phase3b/step 40)" in out
 
     report = job.evaluate(run)
     assert set(report["staged"]["targets"]) >= {"phase1/pos_err_cm", "phase1/contact_f1", "phase2/probe_r2_mass",

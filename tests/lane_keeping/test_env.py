@@ -11,10 +11,12 @@ from mjxlab.tasks.lane_keeping.env import LaneEnvConfig, LaneKeepingEnv
 from mjxlab_deploy.lanesim import LaneSim
 
 
-def drive(env, commands, spawn=0):
-    """Run a fixed list of tanh(u) actions with limit 90 from a spawn; returns poses, rewards, obs."""
+def drive(env, commands, spawn=0, train_progress=None):
+    """Run a fixed list of tanh(u) actions from a spawn, at the final steering limit (90) unless a
+    training progress is given; returns poses, rewards, done, obs and the first state."""
     state = env.reset_at(jax.random.PRNGKey(0), jnp.asarray(spawn))
-    state = state.replace(info={**state.info, "steer_limit_deg": jnp.asarray(90.0)})
+    if train_progress is not None:
+        state = state.replace(info={**state.info, "train_progress": jnp.asarray(train_progress, jnp.float32)})
 
     def body(s, a):
         n = env.step(s, a[None])
@@ -36,6 +38,17 @@ def test_kinematic_robot_drives_15_mm_per_step_and_turns_at_the_commanded_rate(k
     np.testing.assert_allclose(step, 15.0, rtol=1e-4)  # 150 mm/s for 100 ms
     turn = np.degrees(np.diff(poses[5:, 2]))
     np.testing.assert_allclose(turn, 3.0, rtol=1e-3)  # int(90 * 1/3) = 30 deg/s for 100 ms
+
+
+def test_steering_limit_curriculum_is_the_envs_own(kinematic_env):
+    """45 -> 90 deg/s over the first 10% of training, read from the trainer's progress; 90 after."""
+    limit = lambda p: float(kinematic_env.steering_limit(jnp.asarray(p)))  # noqa: E731
+    assert (limit(0.0), limit(0.05), limit(0.1), limit(0.7), limit(1.0)) == pytest.approx((45.0, 67.5, 90.0, 90.0, 90.0))
+    poses, _, _, _, state = drive(kinematic_env, [1.0] * 3, train_progress=0.0)
+    np.testing.assert_allclose(np.degrees(np.diff(poses[:, 2])), 4.5, rtol=1e-3)  # full lock at 45 deg/s
+    assert float(state.info["train_progress"]) == 0.0
+    _, _, _, _, fresh = drive(kinematic_env, [])
+    assert float(fresh.info["train_progress"]) == 1.0  # no trainer: evaluation drives at the final limit
 
 
 def test_jax_env_matches_the_numpy_robot_side_simulator(kinematic_env):
