@@ -3,7 +3,7 @@
     python benchmarks/arm/act_vs_lerobot.py all --config configs/act_arm.yaml --name seed_h100 \\
         [--steps 1000] [--warmup 100] [--window 100] [--holdout 5] [--work /tmp/avl] [key=value ...]
 
-or stage by stage (what benchmarks/gpu_call_4.sh does, each under its own `timeout`):
+or stage by stage (what `benchmarks/gpu/run.sh act` does, each under its own `timeout`):
 
     ... demos   --work W      # our generator, timed (frames/s), written as episode folders
     ... ours    --work W      # tasks/arm/job.py's optimiser / learner / jitted train chunk

@@ -7,7 +7,7 @@ formats of its own records (so that those in benchmarks/results/ stay comparable
 only stops them from each growing their own copy.
 
 For a machine that gets a copy of the tree without .git and installs mjxlab from a wheel (the GPU
-box, benchmarks/gpu_setup.sh): MJXLAB_COMMIT names the commit, MJXLAB_RESULTS the results folder.
+box, benchmarks/gpu/run.sh): MJXLAB_COMMIT names the commit, MJXLAB_RESULTS the results folder.
 Paths are the caller's (its checkout, its results folder), never this file's: installed, it lies
 outside the checkout.
 
