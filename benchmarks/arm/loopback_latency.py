@@ -2,7 +2,7 @@
 
     python benchmarks/arm/loopback_latency.py [--resolution 480x640 --resolution 240x320]
         [--frames 100] [--rate 5] [--hal replay|mjx] [--onnx MODEL.onnx] [--threads 1 --threads 2]
-        [--reuse-models]
+        [--int8] [--reuse-models]
 
 For each resolution (and each server thread count):
 
@@ -21,13 +21,23 @@ For each resolution (and each server thread count):
    `--hal mjx`: the MJX sim HAL itself, whose capture is a ray-cast render of the scene on the
    CPU (it competes with the server for the two cores: figures about the sim as much as the loop).
 4. p50/p99 of every telemetry stage (frame 0, which opens the connection, left out), the achieved
-   rate from the wall-clock stamps, the load average before and after: the machine is shared.
+   rate and the loop period (p50/p99/max of the gaps between frame starts) from the wall-clock stamps,
+   the load average before and after: the machine is shared.
+
+`--int8` also runs every loop with an int8 model of the same ACT (`mjxlab_deploy.arm.quantize`:
+batch norm folded into the convolutions, static QDQ int8 convolutions), calibrated on
+`--calibration-frames` rendered frames of the reach, written as episodes; its parity report
+(fp32 vs int8 actions on frames held out of the calibration) goes into the record. With the
+random-init seed model that parity says how the arithmetic differs, not how a trained policy
+behaves: `benchmarks/arm/int8_closed_loop.py` judges that (parity and closed-loop success in the
+MJX sim HAL) on a trained run.
 """
 
 from __future__ import annotations
 
 import argparse
 import io
+import itertools
 import json
 import os
 import re
@@ -180,6 +190,9 @@ def summarize(csv: Path, rate: float, skip: int = 1) -> dict:
     for r in rows:
         statuses[r["status"]] = statuses.get(r["status"], 0) + 1
     achieved = achieved_rate_hz(kept)
+    # frame k started at its stamp (written when it ended) less its capture-to-actuation time
+    starts = np.array([float(r["wall_time"]) - float(r["total_ms"]) / 1e3 for r in kept])
+    gaps_ms = np.diff(starts) * 1e3
     stages = {k.removesuffix("_ms"): {"p50_ms": round(v["p50"], 2), "p99_ms": round(v["p99"], 2), "mean_ms": round(v["mean"], 2)}
               for k, v in stage_summary(kept).items()}
     return {
@@ -190,6 +203,8 @@ def summarize(csv: Path, rate: float, skip: int = 1) -> dict:
         "target_rate_hz": rate,
         "holds_target_rate": bool(achieved >= 0.99 * rate and statuses.get("ok", 0) == len(rows)),
         "frames_within_period": float(np.mean(totals <= period_ms)) if totals.size else 0.0,
+        "loop_period_ms": {"p50": round(float(np.percentile(gaps_ms, 50)), 2), "p99": round(float(np.percentile(gaps_ms, 99)), 2),
+                           "max": round(float(gaps_ms.max()), 2)},
         "breakdown": stages,
     }
 
@@ -203,6 +218,38 @@ def jpeg_sizes(frames: np.ndarray, quality: int = 85) -> dict:
         Image.fromarray(f).save(buf, format="JPEG", quality=quality)
         sizes.append(len(buf.getvalue()))
     return {"mean_bytes": int(np.mean(sizes)), "min_bytes": int(min(sizes)), "max_bytes": int(max(sizes)), "quality": quality}
+
+
+def int8_model(fp32: Path, tag: str, size: tuple[int, int], args: argparse.Namespace, workdir: Path) -> tuple[Path, dict]:
+    """`fp32` quantized to int8, calibrated on rendered frames of the reach written as episodes
+    (or, with `--reuse-models`, the one an earlier run left in `workdir`); its parity report."""
+    import shutil
+
+    from PIL import Image
+
+    from mjxlab_deploy.arm import quantize
+    from mjxlab_deploy.arm.episodes import EpisodeWriter
+
+    out = fp32.with_name(fp32.stem + ".int8.onnx")
+    report = out.with_suffix(".parity.json")
+    if not (args.reuse_models and out.exists() and report.exists()):
+        print(f"[{tag}] rendering {args.calibration_frames} calibration frames and quantizing to int8", flush=True)
+        frames, states = render_frames(*size, args.calibration_frames, args.rate)
+        episodes = workdir / f"calibration_{tag}"
+        if episodes.exists():
+            shutil.rmtree(episodes)
+        writer = EpisodeWriter(episodes, fps=args.rate, source="sim")
+        writer.begin()
+        for k, (frame, state) in enumerate(zip(frames, states)):
+            buf = io.BytesIO()
+            Image.fromarray(frame).save(buf, format="JPEG", quality=85)
+            writer.add(buf.getvalue(), state, state, k / args.rate)
+        writer.end()
+        quantize.quantize(fp32, episodes, out, calibration_frames=args.calibration_frames * 3 // 4)
+    parity = json.loads(report.read_text())
+    keep = ("model_bytes", "quantization", "frames", "max_abs_diff_deg", "p99_abs_diff_deg", "mean_abs_diff_deg",
+            "first_step_max_abs_diff_deg", "actions_range_deg")
+    return out, {"path": str(out), "source": f"int8 of {fp32.name}", "parity_vs_fp32": {k: parity.get(k) for k in keep}}
 
 
 def seed_model(tag: str, size: tuple[int, int], frames: np.ndarray, states: np.ndarray, workdir: Path, reuse: bool) -> tuple[Path, dict]:
@@ -233,10 +280,15 @@ def one_resolution(size: tuple[int, int], args: argparse.Namespace, workdir: Pat
     else:
         model, model_info = seed_model(tag, size, frames, states, workdir, args.reuse_models)
     print(f"[{tag}] {json.dumps(model_info)}", flush=True)
+    models = [("fp32", model, model_info)]
+    if args.int8:
+        q_model, q_info = int8_model(model, tag, size, args, workdir)
+        print(f"[{tag}] {json.dumps(q_info)}", flush=True)
+        models.append(("int8", q_model, q_info))
     results = []
-    for threads in args.threads or [None]:
-        label = f"{tag}_{args.hal}_t{threads or 'default'}"
-        result: dict = {"resolution": tag, "hal": args.hal, "server_threads": threads or "onnxruntime default",
+    for (precision, model, model_info), threads in itertools.product(models, args.threads or [None]):
+        label = f"{tag}_{args.hal}_{precision}_t{threads or 'default'}"
+        result: dict = {"resolution": tag, "hal": args.hal, "precision": precision, "server_threads": threads or "onnxruntime default",
                         "camera_jpeg": jpeg_sizes(frames), "model": model_info, "loadavg_before": loadavg()}
         server, port = start_server(model, threads, workdir / f"server_{label}.log")
         try:
@@ -272,6 +324,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--hal", choices=("replay", "mjx"), default="replay")
     p.add_argument("--onnx", help="use this exported model instead of exporting the seed-size one (one resolution: its own)")
     p.add_argument("--threads", type=int, action="append", help="server onnxruntime intra-op threads, repeatable (default: onnxruntime's)")
+    p.add_argument("--int8", action="store_true", help="also run each loop with an int8 model of the same ACT")
+    p.add_argument("--calibration-frames", type=int, default=40, help="--int8: rendered frames (3/4 calibrate, 1/4 check parity)")
     p.add_argument("--reuse-models", action="store_true", help="use the seed-size exports an earlier run left in --workdir")
     p.add_argument("--camera-frames", type=int, default=8, help="distinct rendered frames the replay camera cycles through")
     p.add_argument("--workdir", default="/tmp/arm_loopback_latency")

@@ -3,6 +3,7 @@ loopback with the kinematic echo arm (remote and --local)."""
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import subprocess
@@ -219,7 +220,7 @@ def _arm_from(argv: list[str]):
 
 def test_sim_factory_gets_its_sim_options_as_json_or_text():
     """What `--sim-factory mjxlab.tasks.arm.sim_hal:make --sim-option height=48` relies on."""
-    from mjxlab_deploy.arm.client import parse_sim_options
+    from mjxlab_deploy.sim_options import parse_sim_options
 
     arm = _arm_from(["--sim-factory", "arm_testlib:echo_arm_factory", "--sim-option", "height=20",
                      "--sim-option", "width=30", "--sim-option", "start_deg=[80, 81, 82, 83, 84]"])
@@ -242,3 +243,77 @@ def test_bad_sim_factory_or_option_is_named(caplog):
     assert main(["--sim-factory", "arm_testlib:nothing_here", "--frames", "1"]) == 2
     assert main(["--sim-factory", "arm_testlib:echo_arm_factory", "--sim-option", "depth=3", "--frames", "1"]) == 2
     assert "no callable 'nothing_here'" in caplog.text and "unexpected keyword argument 'depth'" in caplog.text
+
+
+def test_reply_ms_is_measured_not_clamped_when_the_server_overlaps_the_send():
+    """A 40 KB frame on a slow link: the server's first byte arrives 2 ms into a 50 ms sendall,
+    so its span (transfer 45 ms + server 10 ms) overlaps the send. The reply took 3 ms on the
+    wire; ``wait_ms - server`` would have said max(0, 10 - 55) = 0."""
+    from mjxlab_deploy.arm.client import BrainResult, reply_ms
+
+    reply = Reply(0, (90.0,) * 5, timing={"transfer_ms": 45.0, "server_ms": 10.0})
+    res = BrainResult(reply, encode_ms=0.1, send_ms=50.0, wait_ms=10.0, round_trip_ms=60.0)
+    assert reply_ms(res) == pytest.approx(5.0)  # 2 ms first byte + 3 ms reply
+    assert reply_ms(BrainResult(Reply(0, (90.0,) * 5, timing={"inference_ms": 3.0}), wait_ms=3.0)) == 0.0  # local: no wire
+
+
+def test_loopback_breakdown_adds_up_and_reply_is_never_a_false_zero(server_factory, tmp_path):
+    server, _ = server_factory()
+    from mjxlab_deploy.arm.telemetry import TelemetryWriter
+
+    with TelemetryWriter(tmp_path / "loop.csv") as tel:
+        run_loop(EchoArmHAL(image_size=(48, 64)), RemoteBrain(*server.address), ClientConfig(rate_hz=50, frames=10), tel)
+    rows = read_rows(tmp_path / "loop.csv")
+    stages = ("capture_ms", "encode_ms", "transfer_ms", "decode_ms", "inference_ms", "ensemble_ms", "reply_ms", "actuation_ms")
+    for r in rows:
+        assert float(r["reply_ms"]) > 0.0
+        # the stages do not overlap, so they cannot add up to more than the frame took
+        assert sum(float(r[k]) for k in stages) <= float(r["total_ms"]) + 0.01
+
+
+def test_client_warns_about_a_rate_mismatch_in_server_mode_too(server_factory, tiny_model, caplog):
+    """The tiny model says it was trained at 6 Hz; the loops run at 5 Hz."""
+    server, _ = server_factory()
+    with caplog.at_level(logging.WARNING, logger="mjxlab_deploy.arm.client"):
+        run_loop(EchoArmHAL(image_size=(24, 32)), RemoteBrain(*server.address), ClientConfig(rate_hz=5, frames=2, realtime=False))
+    assert "model trained at 6 Hz, running at 5 Hz" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="mjxlab_deploy.arm.client"):
+        assert main(["--local", str(tiny_model), "--image-size", "24x32", "--frames", "2", "--rate", "5", "--no-realtime"]) == 0
+    assert "model trained at 6 Hz, running at 5 Hz" in caplog.text
+
+
+class _SlowBrain:
+    """Answers every frame after ``delays_s[n]`` seconds."""
+
+    def __init__(self, delays_s: list[float]) -> None:
+        self.delays_s, self.n = delays_s, 0
+
+    def request(self, obs, timeout):
+        from mjxlab_deploy.arm.client import BrainResult
+
+        time.sleep(self.delays_s[min(self.n, len(self.delays_s) - 1)])
+        self.n += 1
+        return BrainResult(Reply(obs.frame_id, (90.0,) * 5))
+
+    def close(self) -> None:
+        pass
+
+
+def test_loop_keeps_its_rate_on_absolute_deadlines_and_does_not_burst_after_a_late_frame(tmp_path):
+    from mjxlab_deploy.arm.telemetry import TelemetryWriter
+
+    period = 0.05
+    delays = [0.005, 0.03] * 5 + [0.08] + [0.01] * 9  # frame 10 overruns the 50 ms period
+    with TelemetryWriter(tmp_path / "t.csv") as tel:
+        run_loop(EchoArmHAL(image_size=(24, 32)), _SlowBrain(delays), ClientConfig(rate_hz=1 / period, frames=20), tel)
+    rows = read_rows(tmp_path / "t.csv")
+    starts = np.array([float(r["wall_time"]) - float(r["total_ms"]) / 1e3 for r in rows])  # stamped when a frame ends
+    # frames 1-9 took 5 or 30 ms: they still start a period apart, on the schedule
+    # (frame 0 is left out: its capture pays for importing pillow)
+    assert starts[9] - starts[1] == pytest.approx(8 * period, abs=0.005)
+    assert starts[11] - starts[10] > 0.075  # the late frame held the next one up ...
+    assert starts[11] - starts[10] < 0.1  # ... which then started at once
+    # and from there the period again, not a burst of frames to catch up
+    assert starts[19] - starts[11] == pytest.approx(8 * period, abs=0.005)
+    assert np.all(np.diff(starts[11:]) > period / 2)

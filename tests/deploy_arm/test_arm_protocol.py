@@ -152,9 +152,44 @@ def test_close_inside_a_message_is_truncation():
     with b:
         a.sendall(b"\x00\x00")
         a.close()
-        with pytest.raises(ProtocolError, match="truncated length prefix") as e:
+        with pytest.raises(ProtocolError) as e:
             P.recv_observation(b, Limits(), 1.0)
         assert e.value.kind == P.TRUNCATED
+        # said once, counting the bytes of the prefix that arrived
+        assert str(e.value) == "truncated length prefix: stream ended after 2 of 4 bytes"
+
+
+def test_slow_length_prefix_names_what_arrived():
+    a, b = socket.socketpair()
+    with a, b:
+        a.sendall(b"\x00")
+        with pytest.raises(ProtocolError) as e:
+            P.recv_observation(b, Limits(), timeout=0.1)
+        assert e.value.kind == P.TIMEOUT
+        assert str(e.value) == "timeout reading length prefix: got 1 of 4 bytes"
+
+
+def test_deadline_caps_the_wait_and_the_message():
+    """``deadline`` (a new connection's first-message deadline) ends the wait for a message to
+    start and the message itself, whatever the longer timeouts allow."""
+    a, b = socket.socketpair()
+    with a, b:
+        t0 = time.monotonic()
+        with pytest.raises(ProtocolError, match="idle") as e:
+            P.recv_observation(b, Limits(), timeout=5.0, idle_timeout=5.0, deadline=t0 + 0.1)
+        assert e.value.kind == P.TIMEOUT and time.monotonic() - t0 < 0.5
+        a.sendall(b"\x00\x00\x00\x10{")  # a message starts, and stalls
+        t0 = time.monotonic()
+        with pytest.raises(ProtocolError, match="timeout reading header") as e:
+            P.recv_observation(b, Limits(), timeout=5.0, idle_timeout=5.0, deadline=t0 + 0.1)
+        assert time.monotonic() - t0 < 0.5
+
+
+def test_reply_carries_the_models_control_rate():
+    reply = Reply(1, (90.0,) * 5, control_hz=6.0)
+    decoded, _ = P.decode_reply(P.encode_reply(reply))
+    assert decoded.control_hz == 6.0
+    assert P.decode_reply(P.encode_reply(Reply(1, (90.0,) * 5)))[0].control_hz is None  # optional
 
 
 def test_close_inside_the_jpeg_is_a_size_mismatch():

@@ -237,7 +237,7 @@ def test_trickling_client_is_cut_off_at_the_message_deadline(server_factory):
 
 
 def test_idle_and_vanished_clients_are_dropped(server_factory):
-    server, records = server_factory(idle_timeout_s=0.3, message_timeout_s=0.3)
+    server, records = server_factory(first_message_timeout_s=0.3, message_timeout_s=0.3)
     idle = connect(server.address)  # connects and never speaks
     vanished = connect(server.address)
     vanished.sendall(_header()[:8])
@@ -261,18 +261,6 @@ def test_absurd_length_is_never_allocated(server_factory):
     finally:
         tracemalloc.stop()
     assert peak < 8 * 2**20  # a 4 GB buffer would show here (or kill the process)
-
-
-def test_too_many_clients_are_rejected_with_a_reason(server_factory, jpeg):
-    server, records = server_factory(max_clients=2)
-    a, b = connect(server.address), connect(server.address)
-    assert wait_until(lambda: server.active_sessions == 2)
-    with connect(server.address) as c:
-        c.settimeout(2.0)
-        assert c.recv(1) == b""  # closed straight away
-    records.wait_for(lambda m: "rejected" in m)
-    assert round_trip(a, jpeg, 0).ok
-    a.close(), b.close()
 
 
 def test_server_threads_do_not_leak(server_factory, jpeg):

@@ -28,6 +28,7 @@ from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
+from ..sim_options import parse_sim_options
 from .hal import DEFAULT_HOME_DEG, SG90_LIMITS_DEG, SimArmHAL, clamp_joints, limits_array
 from .protocol import Limits, Observation, ProtocolError, Reply, encode_observation, recv_reply, send_all
 from .telemetry import TelemetryWriter
@@ -53,13 +54,15 @@ class ClientConfig:
 
 @dataclass(frozen=True)
 class BrainResult:
-    """One request's outcome: the reply (None if none came in time) and client-side times."""
+    """One request's outcome: the reply (None if none came in time) and client-side times.
+    ``round_trip_ms`` runs from the first byte sent to the reply read (0 without a wire)."""
 
     reply: Reply | None
     encode_ms: float = 0.0
     send_ms: float = 0.0
     wait_ms: float = 0.0
     note: str = ""
+    round_trip_ms: float = 0.0
 
 
 class Brain(Protocol):
@@ -132,7 +135,7 @@ class RemoteBrain:
             self._note(f"server dropped the session: {reply.error}")
         elif not reply.ok:
             self._note(f"server could not use frame {obs.frame_id}: {reply.error}")
-        return BrainResult(reply, enc, _ms(t2 - t1), _ms(t3 - t2))
+        return BrainResult(reply, enc, _ms(t2 - t1), _ms(t3 - t2), round_trip_ms=_ms(t3 - t1))
 
     def close(self) -> None:
         self._drop()
@@ -196,6 +199,8 @@ def run_loop(
     last_safe = clamp_joints(arm.joint_state(), limits)
     statuses: Counter[str] = Counter()
     n, reason = 0, "frames"
+    rate_checked = False
+    next_start = time.perf_counter()
     try:
         while True:
             if stop.is_set():
@@ -209,6 +214,9 @@ def run_loop(
             t1 = time.perf_counter()
             res = brain.request(Observation(tuple(float(v) for v in state), jpeg, time.time(), n), cfg.reply_timeout_s)
             good = _good_action(res.reply)
+            if good and not rate_checked:
+                _warn_rate_mismatch(res.reply.control_hz, cfg.rate_hz)  # type: ignore[union-attr]
+                rate_checked = True
             status = watchdog.update(good, time.monotonic())
             if good:
                 cmd = clamp_joints(res.reply.action, limits)  # type: ignore[union-attr, arg-type]
@@ -230,7 +238,10 @@ def run_loop(
                 log.error("no good reply for %.1f s: arm sent home, stopping", cfg.home_timeout_s)
                 break
             if cfg.realtime:
-                stop.wait(max(0.0, period - (time.perf_counter() - t0)))
+                # Absolute deadlines, so the rate is the rate; a late frame starts the next at
+                # once and the schedule restarts from there (no burst to catch up).
+                next_start = max(next_start + period, time.perf_counter())
+                stop.wait(max(0.0, next_start - time.perf_counter()))
     finally:
         try:
             arm.set_joints(home)
@@ -240,9 +251,26 @@ def run_loop(
     return RunResult(n, reason, dict(statuses))
 
 
+def _warn_rate_mismatch(model_hz: float | None, rate_hz: float) -> None:
+    if model_hz is not None and abs(model_hz - rate_hz) > 1e-6:
+        log.warning("model trained at %g Hz, running at %g Hz: the arm moves more per step than in the demos",
+                    model_hz, rate_hz)
+
+
+def reply_ms(res: BrainResult) -> float:
+    """The reply's time on the wire plus scheduling: the round trip (first byte sent to reply
+    read, client clock) less the server's span (first byte in to reply sent, server clock).
+    Both are durations, so the two clocks need not agree; the request's first-byte latency is
+    the only other thing left in it. ``wait_ms - server`` would not do: the server's span
+    starts while ``sendall`` is still running, so it overlaps ``send_ms``."""
+    timing = res.reply.timing if res.reply is not None else {}
+    if "server_ms" not in timing or "transfer_ms" not in timing:
+        return 0.0  # no wire (local mode) or no reply
+    return res.round_trip_ms - timing["transfer_ms"] - timing["server_ms"]
+
+
 def _row(n: int, status: str, res: BrainResult, cmd: np.ndarray, t0: float, t1: float, t2: float, t3: float) -> dict[str, object]:
     timing = dict(res.reply.timing) if res.reply is not None else {}
-    server = timing.get("server_ms", 0.0) + timing.get("transfer_ms", 0.0)
     row: dict[str, object] = {
         "frame_id": n,
         "wall_time": f"{time.time():.6f}",
@@ -250,7 +278,7 @@ def _row(n: int, status: str, res: BrainResult, cmd: np.ndarray, t0: float, t1: 
         "capture_ms": _ms(t1 - t0),
         "encode_ms": res.encode_ms,
         "send_ms": res.send_ms,
-        "reply_ms": max(0.0, res.wait_ms - server) if "server_ms" in timing else 0.0,
+        "reply_ms": reply_ms(res),
         "actuation_ms": _ms(t3 - t2),
         "total_ms": _ms(t3 - t0),
     }
@@ -320,21 +348,6 @@ def load_sim_factory(spec: str) -> Callable[..., SimArmHAL]:
     if not callable(factory):
         raise ValueError(f"--sim-factory {spec}: {module_name} has no callable {name!r}")
     return factory
-
-
-def parse_sim_options(items: Sequence[str]) -> dict[str, object]:
-    """``["height=48", "placement=[0.2,0.0]", "name=x"]`` -> keyword arguments; values are JSON
-    where they parse (numbers, lists, true/false), the text itself otherwise."""
-    options: dict[str, object] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key.isidentifier():
-            raise ValueError(f"--sim-option must be KEY=VALUE with KEY a Python identifier, got {item!r}")
-        try:
-            options[key] = json.loads(value)
-        except ValueError:
-            options[key] = value
-    return options
 
 
 def make_arm(args: argparse.Namespace, limits: np.ndarray, home: np.ndarray) -> SimArmHAL:
@@ -422,9 +435,6 @@ def _make_brain(args: argparse.Namespace, limits: np.ndarray) -> Brain | None:
     except PolicyLoadError as e:
         log.error("%s", e)
         return None
-    if abs(policy.spec.control_hz - args.rate) > 1e-6:
-        log.warning("model trained at %g Hz, running at %g Hz: the arm moves more per step than in the demos",
-                    policy.spec.control_hz, args.rate)
     gripper = GripperRule()
     if args.gripper == "hysteresis":
         gripper = GripperRule.hysteresis_between(*policy.spec.joint_limits_deg[4])

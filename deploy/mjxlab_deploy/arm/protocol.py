@@ -9,9 +9,11 @@ followed, outside the framing, by exactly ``jpeg_size`` raw JPEG bytes (no base6
 frame costs 40 KB on the wire). A reply is one framed JSON object::
 
     {"frame_id": int, "action": [5 floats], "chunk": [[5 floats] x chunk], "timing": {...},
-     "error": null}
+     "error": null, "control_hz": float}
 
-or, when the server could not use a frame, ``{"frame_id": ..., "action": null, "error": "..."}``.
+(``control_hz`` is optional: the rate the model was trained at, so that the client can warn
+when its loop runs at another), or, when the server could not use a frame,
+``{"frame_id": ..., "action": null, "error": "..."}``.
 
 Everything a peer sends is bounded before it is allocated (``Limits``), every read runs
 under a deadline, and every failure is a ``ProtocolError`` whose ``kind`` is machine-readable
@@ -89,6 +91,7 @@ class Reply:
     chunk: tuple[tuple[float, ...], ...] | None = None
     timing: Mapping[str, float] = field(default_factory=dict)
     error: str | None = None
+    control_hz: float | None = None  # the rate the model's demonstrations were recorded at
 
     @property
     def ok(self) -> bool:
@@ -238,13 +241,16 @@ def decode_observation(data: bytes, limits: Limits = Limits()) -> tuple[Observat
 
 
 def reply_body(reply: Reply) -> dict[str, Any]:
-    return {
+    body = {
         "frame_id": reply.frame_id,
         "action": None if reply.action is None else [float(v) for v in reply.action],
         "chunk": None if reply.chunk is None else [[float(v) for v in row] for row in reply.chunk],
         "timing": {k: float(v) for k, v in reply.timing.items()},
         "error": reply.error,
     }
+    if reply.control_hz is not None:
+        body["control_hz"] = float(reply.control_hz)
+    return body
 
 
 def encode_reply(reply: Reply) -> bytes:
@@ -271,7 +277,10 @@ def parse_reply(obj: Mapping[str, Any]) -> Reply:
     if not isinstance(timing_raw, dict):
         raise ProtocolError(BAD_FIELD, "field 'timing' in reply must be an object")
     timing = {str(k): _finite(v, f"timing.{k}", what) for k, v in timing_raw.items()}
-    return Reply(fid, action, chunk, timing, None)
+    control_hz = obj.get("control_hz")
+    if control_hz is not None:
+        control_hz = _finite(control_hz, "control_hz", what)
+    return Reply(fid, action, chunk, timing, None, control_hz)
 
 
 def decode_reply(data: bytes, limits: Limits = Limits()) -> tuple[Reply, int]:
@@ -289,8 +298,15 @@ def recv_exact(sock: socket.socket, n: int, deadline: float, what: str) -> bytes
     """Read exactly ``n`` bytes before ``deadline`` (``time.monotonic``). The buffer is
     allocated once, and only after ``n`` was checked against the limits."""
     buf = bytearray(n)
+    _recv_into(sock, buf, 0, deadline, what)
+    return bytes(buf)
+
+
+def _recv_into(sock: socket.socket, buf: bytearray, got: int, deadline: float, what: str) -> None:
+    """Fill ``buf`` from offset ``got`` before ``deadline``; errors count bytes of the whole
+    ``buf``, so a message names how much of *it* arrived."""
+    n = len(buf)
     view = memoryview(buf)
-    got = 0
     while got < n:
         remaining = deadline - time.monotonic()
         if remaining <= 0:
@@ -305,33 +321,35 @@ def recv_exact(sock: socket.socket, n: int, deadline: float, what: str) -> bytes
         if k == 0:
             raise ProtocolError(TRUNCATED, f"truncated {what}: stream ended after {got} of {n} bytes")
         got += k
-    return bytes(buf)
 
 
-def _recv_prefix(sock: socket.socket, timeout: float, idle_timeout: float | None) -> tuple[bytes, float, float]:
+def _recv_prefix(
+    sock: socket.socket, timeout: float, idle_timeout: float | None, deadline: float | None = None
+) -> tuple[bytes, float, float]:
     """Wait up to ``idle_timeout`` for a message to start, then give the whole message
     ``timeout``: a client that trickles one byte a second cannot hold a session forever.
-    Returns ``(prefix, deadline, start time)``."""
-    sock.settimeout(timeout if idle_timeout is None else idle_timeout)
+    ``deadline`` (``time.monotonic``), when given, caps both: the message must be complete by
+    then. Returns ``(prefix, message deadline, start time)``."""
+    wait = timeout if idle_timeout is None else idle_timeout
+    if deadline is not None:
+        wait = min(wait, deadline - time.monotonic())
+    if wait <= 0:
+        raise ProtocolError(TIMEOUT, "timeout: no message started before the deadline")
+    sock.settimeout(wait)
     try:
         first = sock.recv(PREFIX.size)
     except (socket.timeout, TimeoutError):
-        wait = timeout if idle_timeout is None else idle_timeout
-        raise ProtocolError(TIMEOUT, f"timeout: no message started within {wait:g} s (idle peer)") from None
+        raise ProtocolError(TIMEOUT, f"timeout: no message started within {wait:.3g} s (idle peer)") from None
     except OSError as e:
         raise ProtocolError(CONNECTION, f"connection lost waiting for a message: {e}") from None
     if not first:
         raise ConnectionClosed()
     start = time.monotonic()
-    deadline = start + timeout
-    if len(first) < PREFIX.size:
-        try:
-            first += recv_exact(sock, PREFIX.size - len(first), deadline, "length prefix")
-        except ProtocolError as e:
-            if e.kind == TRUNCATED:
-                raise ProtocolError(TRUNCATED, f"truncated length prefix: {e}") from None
-            raise
-    return first, deadline, start
+    message_deadline = start + timeout if deadline is None else min(start + timeout, deadline)
+    prefix = bytearray(PREFIX.size)
+    prefix[: len(first)] = first
+    _recv_into(sock, prefix, len(first), message_deadline, "length prefix")
+    return bytes(prefix), message_deadline, start
 
 
 def send_all(sock: socket.socket, data: bytes, timeout: float) -> None:
@@ -355,9 +373,15 @@ class Received:
 
 
 def recv_observation(
-    sock: socket.socket, limits: Limits, timeout: float, idle_timeout: float | None = None
+    sock: socket.socket,
+    limits: Limits,
+    timeout: float,
+    idle_timeout: float | None = None,
+    deadline: float | None = None,
 ) -> Received:
-    prefix, deadline, started = _recv_prefix(sock, timeout, idle_timeout)
+    """One observation: it may start within ``idle_timeout`` and must then be complete within
+    ``timeout``; with ``deadline`` (``time.monotonic``) it must also be complete by then."""
+    prefix, deadline, started = _recv_prefix(sock, timeout, idle_timeout, deadline)
     n = parse_length(prefix, limits.max_header_bytes, "header")
     header = decode_json(recv_exact(sock, n, deadline, "header"), "observation header")
     state, size, ts, fid = parse_observation_header(header, limits)
