@@ -30,7 +30,6 @@ from pathlib import Path
 import numpy as np
 
 from mjxlab.run import provenance as prov
-from mjxlab.run.provenance import loadavg
 
 REPO = Path(__file__).resolve().parents[2]
 RESULTS = prov.results_dir(REPO / "benchmarks" / "results")
@@ -87,14 +86,9 @@ def main(argv: list[str] | None = None) -> dict:
 
     workdir = Path(args.workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    doc: dict = {
-        "device": f"{prov.cpu_device()}, onnxruntime {ort.__version__} CPU; server, client and attacker on the same cores",
-        "date": prov.utc_date(),
-        "commit": prov.commit(REPO, dirty=True, fallback=""),
-        "command": prov.script_command(argv, REPO),
-        "model": args.onnx,
-        "loadavg_start": loadavg(),
-    }
+    doc: dict = {**prov.record_header(argv, REPO, f"{prov.cpu_device()}, onnxruntime {ort.__version__} CPU; "
+                                                   "server, client and attacker on the same cores"),
+                 "model": args.onnx}
     server, port = start_server(args.onnx, workdir / "server.log")
     try:
         silent = SilentSockets(("127.0.0.1", port), 8, reconnect_s=1.9)
@@ -136,11 +130,7 @@ def main(argv: list[str] | None = None) -> dict:
     finally:
         server.terminate()
         server.wait(10)
-    doc["loadavg_end"] = loadavg()
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(doc, indent=1) + "\n")
-    print(f"wrote {out}")
+    prov.write_record(doc, args.out)
     return doc
 
 

@@ -27,7 +27,6 @@ from pathlib import Path
 import numpy as np
 
 from mjxlab.run import provenance as prov
-from mjxlab.run.provenance import loadavg
 
 REPO = Path(__file__).resolve().parents[2]
 RESULTS = prov.results_dir(REPO / "benchmarks" / "results")
@@ -105,11 +104,7 @@ def main(argv: list[str] | None = None) -> dict:
     export_path = fp32.with_suffix(".parity.json")  # mjxlab export's report, beside the model
     export_report = json.loads(export_path.read_text()) if export_path.exists() else {}
     doc = {
-        "device": f"{prov.cpu_device()}, onnxruntime {ort.__version__} CPU",
-        "date": prov.utc_date(),
-        "commit": prov.commit(REPO, dirty=True, fallback=""),
-        "command": prov.script_command(argv, REPO),
-        "loadavg_start": loadavg(),
+        **prov.record_header(argv, REPO, f"{prov.cpu_device()}, onnxruntime {ort.__version__} CPU"),
         "run": str(run.path),
         "model": {"params": export_report.get("params"), "image": [cfg.model.image_height, cfg.model.image_width],
                   "chunk_size": cfg.model.chunk_size},
@@ -135,12 +130,8 @@ def main(argv: list[str] | None = None) -> dict:
     doc["trials"] = [{"zone": a["zone"], "placement": a["placement"], "fp32": a["success"], "int8": b["success"],
                       "fp32_max_lifted_s": a["max_lifted_s"], "int8_max_lifted_s": b["max_lifted_s"]}
                      for a, b in zip(trials["fp32"], trials["int8"])]
-    doc["loadavg_end"] = loadavg()
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(doc, indent=1) + "\n")
     print(json.dumps(doc["paired"]))
-    print(f"wrote {out}")
+    prov.write_record(doc, args.out)
     return doc
 
 

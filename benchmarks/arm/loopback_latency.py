@@ -87,18 +87,6 @@ def replay_arm(frames: str, jpeg_quality: int = 85):
     return ReplayCameraArm()
 
 
-# ----- provenance --------------------------------------------------------------------------------
-def provenance(argv: list[str]) -> dict:
-    import onnxruntime as ort
-
-    return {
-        "device": f"{prov.cpu_device()}, onnxruntime {ort.__version__} CPU; server and client on the same cores",
-        "date": prov.utc_date(),
-        "commit": prov.commit(REPO, dirty=True, fallback=""),
-        "command": prov.script_command(argv, REPO),
-    }
-
-
 # ----- frames and model --------------------------------------------------------------------------
 def render_frames(height: int, width: int, count: int, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
     """`count` frames uint8 [K, H, W, 3] of the MJX arm reaching from home, and the states they show."""
@@ -339,17 +327,16 @@ def main(argv: list[str] | None = None) -> dict:
         sizes = [(int(meta["image_height"]), int(meta["image_width"]))]
     workdir = Path(args.workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    doc = {**provenance(argv), "loadavg_start": loadavg(),
+    import onnxruntime as ort
+
+    device = f"{prov.cpu_device()}, onnxruntime {ort.__version__} CPU; server and client on the same cores"
+    doc = {**prov.record_header(argv, REPO, device),
            "note": "frame 0 (connection set-up) is left out of the breakdown; stages as in mjxlab_deploy/arm/README.md (telemetry)",
            "client_watchdog": {"reply_timeout_s": REPLY_TIMEOUT_S, "home_timeout_s": HOME_TIMEOUT_S},
            "runs": []}
     for size in sizes:
         doc["runs"] += one_resolution(size, args, workdir)
-    doc["loadavg_end"] = loadavg()
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(doc, indent=1) + "\n")
-    print(f"wrote {out}")
+    prov.write_record(doc, args.out)
     return doc
 
 

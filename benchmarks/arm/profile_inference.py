@@ -84,19 +84,14 @@ def main(argv: list[str] | None = None) -> dict:
     args = p.parse_args(argv[1:])
     import onnxruntime as ort
 
-    doc = {"device": f"{prov.cpu_device()}, onnxruntime {ort.__version__} CPU", "date": prov.utc_date(),
-           "commit": prov.commit(REPO, dirty=True, fallback=""), "command": prov.script_command(argv, REPO),
-           "profiles": []}
+    doc = {**prov.record_header(argv, REPO, f"{prov.cpu_device()}, onnxruntime {ort.__version__} CPU"), "profiles": []}
     for model in args.models:
         before = loadavg()
         result = profile(model, args.threads, args.runs)
         doc["profiles"].append({**result, "loadavg_before": before, "loadavg_after": loadavg()})
         top = ", ".join(f'{o["op"]} {o["ms_per_run"]} ms ({100 * o["share"]:.0f} %)' for o in result["by_op_type"][:4])
         print(f"{model}: {result['wall_ms']} per run; {top}", flush=True)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(doc, indent=1) + "\n")
-    print(f"wrote {out}")
+    prov.write_record(doc, args.out)
     return doc
 
 

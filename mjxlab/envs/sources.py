@@ -14,11 +14,11 @@ mjxlab's resampling `AutoReset` (a fresh initial state each episode). All of the
 
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import jax
+from mjxlab_deploy import import_path
 
 from mjxlab.config import ConfigError
 
@@ -57,17 +57,10 @@ def _source_kind(cfg: EnvSourceConfig) -> str:
 
 def load_callable(path: str) -> Callable[..., Any]:
     """`package.module:function` -> the function, with errors that say which part is wrong."""
-    module_name, sep, attr = path.partition(":")
-    if not sep or not module_name or not attr:
-        raise ConfigError(f"env.make={path!r}: expected 'package.module:function', e.g. my_pkg.envs:make_env")
     try:
-        module = importlib.import_module(module_name)
-    except ImportError as err:
-        raise ConfigError(f"env.make={path!r}: cannot import {module_name!r} ({err}); is it installed or on PYTHONPATH?") from None
-    fn = getattr(module, attr, None)
-    if not callable(fn):
-        raise ConfigError(f"env.make={path!r}: {module_name} has no callable {attr!r}")
-    return fn
+        return import_path.load_callable(path, "env.make", "my_pkg.envs:make_env")
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
 
 
 def make_base_env(cfg: EnvSourceConfig) -> Any:

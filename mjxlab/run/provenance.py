@@ -99,3 +99,22 @@ def loadavg() -> list[float]:
 def results_dir(default: str | Path) -> Path:
     """MJXLAB_RESULTS if set, else `default` (the caller's benchmarks/results)."""
     return Path(os.environ.get("MJXLAB_RESULTS") or default)
+
+
+def record_header(argv: list[str], repo: str | Path, device: str) -> dict:
+    """The keys a script's record starts with: device, date, commit (`-dirty` if the tree has
+    changes), command (`python SCRIPT ARGS` relative to `repo`) and the load at the start."""
+    return {"device": device, "date": utc_date(), "commit": commit(repo, dirty=True, fallback=""),
+            "command": script_command(argv, repo), "loadavg_start": loadavg()}
+
+
+def write_record(doc: dict, out: str | Path) -> Path:
+    """Adds the load at the end, writes `doc` as indented JSON to `out` (folders made) and says where."""
+    import json
+
+    doc["loadavg_end"] = loadavg()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(doc, indent=1) + "\n")
+    print(f"wrote {out}")
+    return out

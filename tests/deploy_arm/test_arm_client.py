@@ -230,7 +230,7 @@ def test_sim_factory_gets_its_sim_options_as_json_or_text():
 
 def test_bad_sim_factory_or_option_is_named(caplog):
     cases = {
-        "MODULE:CALLABLE": ["--sim-factory", "arm_testlib"],
+        "package.module:function": ["--sim-factory", "arm_testlib"],
         "cannot import 'no_such_module_xyz'": ["--sim-factory", "no_such_module_xyz:make"],
         "no callable 'nothing_here'": ["--sim-factory", "arm_testlib:nothing_here"],
         "KEY=VALUE": ["--sim-factory", "arm_testlib:echo_arm_factory", "--sim-option", "height"],
@@ -317,3 +317,17 @@ def test_loop_keeps_its_rate_on_absolute_deadlines_and_does_not_burst_after_a_la
     # and from there the period again, not a burst of frames to catch up
     assert starts[19] - starts[11] == pytest.approx(8 * period, abs=0.005)
     assert np.all(np.diff(starts[11:]) > period / 2)
+
+
+def test_wait_until_never_returns_before_its_deadline_and_a_stop_ends_it():
+    from mjxlab_deploy.arm.client import wait_until
+
+    stop = threading.Event()
+    for wait_s in (0.0, 0.001, 0.004, 0.02):  # inside and beyond the spin window
+        deadline = time.perf_counter() + wait_s
+        assert wait_until(deadline, stop)
+        assert time.perf_counter() >= deadline
+    threading.Timer(0.05, stop.set).start()
+    t0 = time.perf_counter()
+    assert not wait_until(t0 + 30.0, stop)
+    assert time.perf_counter() - t0 < 5.0  # the stop, not the 30 s deadline, ended it

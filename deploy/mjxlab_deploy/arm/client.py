@@ -13,7 +13,6 @@ Pi, no server) and ``--teleop DIR`` (keyboard control, recording episodes).
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import logging
 import math
@@ -28,6 +27,7 @@ from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
+from ..import_path import load_callable
 from ..sim_options import parse_sim_options
 from .hal import DEFAULT_HOME_DEG, SG90_LIMITS_DEG, SimArmHAL, clamp_joints, limits_array
 from .protocol import Limits, Observation, ProtocolError, Reply, encode_observation, recv_reply, send_all
@@ -241,7 +241,7 @@ def run_loop(
                 # Absolute deadlines, so the rate is the rate; a late frame starts the next at
                 # once and the schedule restarts from there (no burst to catch up).
                 next_start = max(next_start + period, time.perf_counter())
-                stop.wait(max(0.0, next_start - time.perf_counter()))
+                wait_until(next_start, stop)
     finally:
         try:
             arm.set_joints(home)
@@ -249,6 +249,24 @@ def run_loop(
         finally:
             brain.close()
     return RunResult(n, reason, dict(statuses))
+
+
+def wait_until(deadline: float, stop: threading.Event, spin_s: float = 0.002) -> bool:
+    """Wait until ``time.perf_counter()`` reaches ``deadline``; False if ``stop`` was set first.
+
+    A timed wait wakes up to ~0.5 ms late, so the loop period would wander by that much: the
+    wait sleeps until ``spin_s`` before the deadline and yields in a loop for the rest.
+    """
+    while True:
+        remaining = deadline - time.perf_counter()
+        if remaining <= 0.0:
+            return True
+        if stop.is_set():
+            return False
+        if remaining > spin_s:
+            stop.wait(remaining - spin_s)
+        else:
+            time.sleep(0)
 
 
 def _warn_rate_mismatch(model_hz: float | None, rate_hz: float) -> None:
@@ -336,18 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def load_sim_factory(spec: str) -> Callable[..., SimArmHAL]:
-    """``MODULE:CALLABLE`` -> the callable, with an error that says which half is wrong."""
-    module_name, sep, name = spec.partition(":")
-    if not sep or not module_name or not name:
-        raise ValueError(f"--sim-factory must be MODULE:CALLABLE (e.g. mjxlab.tasks.arm.sim_hal:make), got {spec!r}")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as e:
-        raise ValueError(f"--sim-factory {spec}: cannot import {module_name!r} ({e}); is it installed in this environment?") from None
-    factory = getattr(module, name, None)
-    if not callable(factory):
-        raise ValueError(f"--sim-factory {spec}: {module_name} has no callable {name!r}")
-    return factory
+    return load_callable(spec, "--sim-factory", "mjxlab.tasks.arm.sim_hal:make")
 
 
 def make_arm(args: argparse.Namespace, limits: np.ndarray, home: np.ndarray) -> SimArmHAL:

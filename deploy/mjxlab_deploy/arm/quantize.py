@@ -70,6 +70,22 @@ def _per_channel(value: np.ndarray, channels: int) -> np.ndarray | None:
     return None
 
 
+def _consumers(graph: Any) -> dict[str, list[Any]]:
+    """Value name -> the nodes that read it."""
+    consumers: dict[str, list[Any]] = defaultdict(list)
+    for node in graph.node:
+        for name in node.input:
+            consumers[name].append(node)
+    return consumers
+
+
+def _drop_nodes(graph: Any, removed: set[int]) -> None:
+    """Removes the nodes whose ``id`` is in ``removed``, keeping the order of the rest."""
+    kept = [node for node in graph.node if id(node) not in removed]
+    del graph.node[:]
+    graph.node.extend(kept)
+
+
 def fold_conv_affine(model: Any) -> int:
     """Fold each run of constant per-channel Sub / Mul / Div / Add after a Conv into the Conv's
     weights and bias, in place; returns how many convolutions absorbed one. Only chains whose
@@ -79,11 +95,7 @@ def fold_conv_affine(model: Any) -> int:
 
     graph = model.graph
     constants = {init.name: init for init in graph.initializer}
-    consumers: dict[str, list[Any]] = defaultdict(list)
-    for node in graph.node:
-        for name in node.input:
-            consumers[name].append(node)
-    graph_outputs = {o.name for o in graph.output}
+    consumers, graph_outputs = _consumers(graph), {o.name for o in graph.output}
     removed: set[int] = set()
     folded = 0
     for conv in graph.node:
@@ -126,9 +138,7 @@ def fold_conv_affine(model: Any) -> int:
         conv.output[0] = out  # the conv now produces what the chain's last node did
         removed.update(id(node) for node in chain)
         folded += 1
-    kept = [node for node in graph.node if id(node) not in removed]
-    del graph.node[:]
-    graph.node.extend(kept)
+    _drop_nodes(graph, removed)
     used = {name for node in graph.node for name in node.input}
     unused = [init for init in graph.initializer if init.name not in used]
     for init in unused:
@@ -146,11 +156,7 @@ def fold_pad_into_maxpool(model: Any) -> int:
 
     graph = model.graph
     constants = {init.name: numpy_helper.to_array(init) for init in graph.initializer}
-    consumers: dict[str, list[Any]] = defaultdict(list)
-    for node in graph.node:
-        for name in node.input:
-            consumers[name].append(node)
-    graph_outputs = {o.name for o in graph.output}
+    consumers, graph_outputs = _consumers(graph), {o.name for o in graph.output}
     removed: set[int] = set()
     for pad in graph.node:
         if pad.op_type != "Pad" or len(pad.input) not in (2, 3) or pad.output[0] in graph_outputs:
@@ -173,9 +179,7 @@ def fold_pad_into_maxpool(model: Any) -> int:
         pool.attribute.extend([*kept, helper.make_attribute("pads", spatial)])
         pool.input[0] = pad.input[0]
         removed.add(id(pad))
-    nodes = [node for node in graph.node if id(node) not in removed]
-    del graph.node[:]
-    graph.node.extend(nodes)
+    _drop_nodes(graph, removed)
     onnx.checker.check_model(model)
     return len(removed)
 
