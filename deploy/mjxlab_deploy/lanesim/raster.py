@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .track import Track, resample_closed
+from .track import Track, intersection_heading, rect_frame, resample_closed
 
 ROAD = 0.12  # dark road surface
 FLOOR = 0.38  # the hall floor around the course
@@ -98,11 +98,11 @@ def rasterize(track: Track, texel: float = 5.0, num_levels: int = 6) -> FloorTex
     px, py = _texel_centres(shape, origin, texel)
     unmarked = np.zeros(shape, dtype=bool)
     for inter in track.intersections:
-        (cx, cy), (sw, sh) = inter["center"], inter["size"]
-        unmarked |= (np.abs(px - cx) < sw / 2) & (np.abs(py - cy) < sh / 2)
+        u, v = rect_frame(px, py, inter["center"], intersection_heading(inter))
+        unmarked |= (np.abs(u) < inter["size"][0] / 2) & (np.abs(v) < inter["size"][1] / 2)
     crosswalk_mask = np.zeros(shape, dtype=bool)
     for cw in track.crosswalks:
-        u, v = _local(px, py, cw)
+        u, v = rect_frame(px, py, cw["center"], cw["heading_deg"])
         crosswalk_mask |= (np.abs(u) < cw["length"] / 2) & (np.abs(v) < cw["width"] / 2)
 
     paint = np.zeros(shape, dtype=np.float64)
@@ -118,7 +118,7 @@ def rasterize(track: Track, texel: float = 5.0, num_levels: int = 6) -> FloorTex
         dash = np.where(crosswalk_mask, 0.0, dash)
         paint = np.maximum(paint, _coverage(d, line_half, texel) * dash)
     for cw in track.crosswalks:
-        u, v = _local(px, py, cw)
+        u, v = rect_frame(px, py, cw["center"], cw["heading_deg"])
         period = cw["stripe"] + cw["gap"]
         across = np.mod(v + cw["width"] / 2, period)
         stripe = _coverage(np.abs(across - cw["stripe"] / 2), cw["stripe"] / 2, texel)
@@ -132,14 +132,6 @@ def rasterize(track: Track, texel: float = 5.0, num_levels: int = 6) -> FloorTex
         prev = levels[-1]
         levels.append(prev.reshape(prev.shape[0] // 2, 2, prev.shape[1] // 2, 2).mean(axis=(1, 3)).astype(np.float32))
     return FloorTexture(levels=tuple(levels), origin=origin, texel=texel)
-
-
-def _local(px, py, rect: dict):
-    """Coordinates along (u) and across (v) a rotated rectangle's heading."""
-    cx, cy = rect["center"]
-    th = np.deg2rad(rect["heading_deg"])
-    dx, dy = px - cx, py - cy
-    return dx * np.cos(th) + dy * np.sin(th), -dx * np.sin(th) + dy * np.cos(th)
 
 
 __all__ = ["FloorTexture", "rasterize", "resample_closed", "ROAD", "FLOOR", "LINE"]

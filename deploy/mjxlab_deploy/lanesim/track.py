@@ -7,14 +7,16 @@ A track file is JSON (or YAML where PyYAML is installed), all lengths in mm:
      "lanes": {"outer": [[x, y], ...], "inner": [...]},   # lane centre lines in driving order, closed
      "edge_lines": [[[x, y], ...], ...],          # solid lines (closed polylines, like every line here)
      "center_lines": [{"points": [[x, y], ...], "dash": 200, "gap": 200}],
-     "intersections": [{"center": [x, y], "size": [w, h]}],   # unmarked inside, unsigned for progress
-     "crosswalks": [{"center": [x, y], "heading_deg": h, "length": l, "width": w, "stripe": s, "gap": g}],
+     "intersections": [{"center": [x, y], "size": [along, across], "heading_deg": h}],  # at most one;
+                                                  # unmarked inside, unsigned for progress; heading optional (0)
+     "crosswalks": [{"center": [x, y], "heading_deg": h, "length": l, "width": w, "stripe": s, "gap": g}, ...],
      "box_length": 250,
      "spawns": [{"x": ..., "y": ..., "phi_deg": ..., "box_id": ..., "lane": "outer"}]}
 
 Progress boxes are generated from each lane centre line: consecutive stations `box_length` apart
-give convex quads one lane wide; stations inside an intersection are skipped so that the
-intersection is one unsigned box. Boxes read and write the seed's `boxes.csv` format
+give convex quads one lane wide; stations inside an intersection (a rectangle `size` = [along,
+across] its heading, rotated by `heading_deg` counter-clockwise about its centre) are skipped so
+that the intersection is one unsigned box: that rotated rectangle's four corners. Boxes read and write the seed's `boxes.csv` format
 (`box_id,x1,y1,x2,y2,x3,y3,x4,y4,is_intersection`).
 """
 
@@ -33,6 +35,8 @@ import numpy as np
 FAR_BOX = np.array([[0.0, 0.0], [1000.0, 0.0], [1000.0, 1000.0], [0.0, 1000.0]]) + 1.0e7
 
 REQUIRED_KEYS = ("lane_width", "line_width", "road", "lanes", "edge_lines", "center_lines", "spawns")
+INTERSECTION_KEYS = ("center", "size")  # + optional heading_deg (default 0: axis-aligned)
+CROSSWALK_KEYS = ("center", "heading_deg", "length", "width", "stripe", "gap")
 
 
 class TrackError(ValueError):
@@ -126,8 +130,8 @@ class Track:
             lanes=lanes,
             edge_lines=[_polyline(p, f"edge_lines[{i}]") for i, p in enumerate(data["edge_lines"])],
             center_lines=[{**c, "points": _polyline(c["points"], f"center_lines[{i}]")} for i, c in enumerate(data["center_lines"])],
-            intersections=list(data.get("intersections", [])),
-            crosswalks=list(data.get("crosswalks", [])),
+            intersections=[_rect_dict(r, f"intersections[{i}]", INTERSECTION_KEYS) for i, r in enumerate(data.get("intersections", []))],
+            crosswalks=[_rect_dict(r, f"crosswalks[{i}]", CROSSWALK_KEYS) for i, r in enumerate(data.get("crosswalks", []))],
             box_length=float(data.get("box_length", 250.0)),
             spawns=spawns,
         )
@@ -168,6 +172,18 @@ class Track:
         return (pts[:, 0].min() - margin, pts[:, 1].min() - margin, pts[:, 0].max() + margin, pts[:, 1].max() + margin)
 
 
+def _rect_dict(rect, key: str, required: tuple[str, ...]) -> dict:
+    """Check a rectangle entry (intersection or crosswalk); returned unchanged so files round-trip."""
+    if not isinstance(rect, dict):
+        raise TrackError(f"{key} must be an object with keys {list(required)}")
+    missing = [k for k in required if k not in rect]
+    if missing:
+        raise TrackError(f"{key} is missing key(s) {missing}; required: {list(required)}")
+    if np.shape(rect["center"]) != (2,) or ("size" in rect and np.shape(rect["size"]) != (2,)):
+        raise TrackError(f"{key}: center (and size) must be [x, y] pairs in mm")
+    return rect
+
+
 def _polyline(points, key: str) -> np.ndarray:
     arr = np.asarray(points, dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 2:
@@ -191,15 +207,32 @@ def resample_closed(points: np.ndarray, spacing: float) -> tuple[np.ndarray, np.
     return pts, tangent
 
 
-def in_rect(points: np.ndarray, center, size, margin: float = 0.0) -> np.ndarray:
+def rect_frame(x, y, center, heading_deg: float = 0.0):
+    """Coordinates along (u) and across (v) a rectangle's heading, from its centre."""
+    th = math.radians(heading_deg)
+    c, s = math.cos(th), math.sin(th)
+    dx, dy = x - center[0], y - center[1]
+    return dx * c + dy * s, -dx * s + dy * c
+
+
+def in_rect(points: np.ndarray, center, size, margin: float = 0.0, heading_deg: float = 0.0) -> np.ndarray:
     half = np.asarray(size, dtype=np.float64) / 2 + margin
-    d = np.abs(np.asarray(points) - np.asarray(center, dtype=np.float64))
-    return np.all(d <= half, axis=-1)
+    pts = np.asarray(points, dtype=np.float64)
+    u, v = rect_frame(pts[..., 0], pts[..., 1], center, heading_deg)
+    return (np.abs(u) <= half[0]) & (np.abs(v) <= half[1])
 
 
-def rect_corners(center, size) -> np.ndarray:
+def rect_corners(center, size, heading_deg: float = 0.0) -> np.ndarray:
+    """The four corners, counter-clockwise from the back-right, of a rectangle rotated by heading_deg."""
     (cx, cy), (w, h) = center, size
-    return np.array([[cx - w / 2, cy - h / 2], [cx + w / 2, cy - h / 2], [cx + w / 2, cy + h / 2], [cx - w / 2, cy + h / 2]])
+    th = math.radians(heading_deg)
+    c, s = math.cos(th), math.sin(th)
+    local = np.array([[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]])
+    return np.stack([cx + local[:, 0] * c - local[:, 1] * s, cy + local[:, 0] * s + local[:, 1] * c], axis=1)
+
+
+def intersection_heading(inter: dict) -> float:
+    return float(inter.get("heading_deg", 0.0))
 
 
 def _runs_outside(inside: np.ndarray) -> list[np.ndarray]:
@@ -228,12 +261,15 @@ def lane_boxes(centerline: np.ndarray, lane_width: float, box_length: float, int
 
     The lane is cut where it enters an intersection; each piece outside is divided into equal
     boxes, so boxes end exactly at the intersection's edge. The intersection box is `overlap` mm
-    larger than the cut, so no gap is left between them.
+    larger than the cut, so no gap is left between them; where a lane meets the rectangle's side
+    obliquely, the square end of its last box leaves a wedge, and the box grows by that wedge too.
     """
+    if len(intersections) > 1:
+        raise TrackError(f"a track has at most one intersection (one unsigned progress box), got {len(intersections)}")
     dense, tangent = resample_closed(centerline, 5.0)
     inside = np.zeros(len(dense), dtype=bool)
     for inter in intersections:
-        inside |= in_rect(dense, inter["center"], inter["size"])
+        inside |= in_rect(dense, inter["center"], inter["size"], heading_deg=intersection_heading(inter))
     half = lane_width / 2
     boxes = []
     for run in _runs_outside(inside):
@@ -253,11 +289,26 @@ def lane_boxes(centerline: np.ndarray, lane_width: float, box_length: float, int
             boxes.append([a - na * half, b - nb * half, b + nb * half, a + na * half])
     if intersections:
         inter = intersections[0]
-        size = np.asarray(inter["size"], dtype=np.float64) + 2 * overlap
-        inter_box, has_inter = rect_corners(inter["center"], size), True
+        grow = overlap + _oblique_wedge(tangent[inside != np.roll(inside, 1)], inter, half)
+        size = np.asarray(inter["size"], dtype=np.float64) + 2 * grow
+        inter_box, has_inter = rect_corners(inter["center"], size, intersection_heading(inter)), True
     else:
         inter_box, has_inter = FAR_BOX.copy(), False
     return Boxes(corners=np.asarray(boxes), intersection=inter_box, has_intersection=has_inter)
+
+
+def _oblique_wedge(tangents: np.ndarray, inter: dict, half_lane: float) -> float:
+    """How far a lane's square box end falls short of the intersection side it crosses at an angle.
+
+    Rounded to 0.1 mm so a lane that meets the side square-on (every axis-aligned crossing) gets
+    exactly 0, not floating-point dust, and its boxes stay what they always were.
+    """
+    if len(tangents) == 0:
+        return 0.0
+    tu, tv = rect_frame(tangents[:, 0], tangents[:, 1], (0.0, 0.0), intersection_heading(inter))
+    # the side crossed is the one the lane runs most nearly square to
+    square, slant = np.maximum(np.abs(tu), np.abs(tv)), np.minimum(np.abs(tu), np.abs(tv))
+    return round(float(np.max(half_lane * slant / np.maximum(square, 1e-9))), 1)
 
 
 def write_boxes_csv(boxes: Boxes, path: str | Path) -> None:
