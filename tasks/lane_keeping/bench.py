@@ -1,9 +1,13 @@
 """Lane-keeping benchmarks: env throughput and end-to-end PPO training throughput.
 
-    mjxlab bench lane_env [--envs 1024,4096,16384] [--backend mjx] [--out FILE]
+    mjxlab bench lane_env [--envs 1024,4096,16384] [--backend mjx] [--courses 1,64] [key=value ...] [--out FILE]
     mjxlab bench lane_ppo [CONFIG] [key=value ...] [--out FILE]
 
 Each writes a JSON record with the device, date, commit and command beside its figures.
+`--courses 1,64` measures the env on 1 course (`env.track`) and on N generated ones (`env.tracks`:
+course_gen seeds 0..N-1, each env drawing its course at reset), with the device memory their
+stacked textures, boxes and spawns take; `key=value` items override the env config (e.g.
+`camera.width=80 camera.height=60 texel_mm=10` for the quick preset's env).
 """
 
 from __future__ import annotations
@@ -32,14 +36,23 @@ def record_header(argv: list[str]) -> dict:
     }
 
 
-def env_throughput(num_envs: int, backend: str, steps: int = 100, randomization: bool = True) -> dict:
+def env_throughput(num_envs: int, backend: str, steps: int = 100, randomization: bool = True, courses: int = 1,
+                   overrides: tuple[str, ...] = ()) -> dict:
+    from mjxlab import config as config_lib
     from mjxlab.envs import wrap_for_training
     from mjxlab_deploy.lanesim.world import full_randomization
 
+    from .courses import CourseGenerator, TrackSet
     from .env import LaneEnvConfig, LaneKeepingEnv
 
-    cfg = LaneEnvConfig(backend=backend, randomization=full_randomization() if randomization else LaneEnvConfig().randomization)
-    env = wrap_for_training(LaneKeepingEnv(cfg))
+    cfg = config_lib.build(LaneEnvConfig, {"backend": backend}, list(overrides))
+    cfg = replace(cfg, randomization=full_randomization() if randomization else LaneEnvConfig().randomization)
+    if courses > 1:
+        cfg = replace(cfg, tracks=TrackSet(generate=CourseGenerator(count=courses)))
+    t = time.time()
+    base = LaneKeepingEnv(cfg)
+    build_s = time.time() - t
+    env = wrap_for_training(base)
 
     def run(state, rng):
         def body(carry, _):
@@ -64,8 +77,17 @@ def env_throughput(num_envs: int, backend: str, steps: int = 100, randomization:
         jax.block_until_ready(out)
         times.append(time.time() - t)
     best = min(times)
-    return {"num_envs": num_envs, "backend": backend, "randomization": randomization, "steps": steps,
-            "compile_s": compile_s, "seconds": best, "env_steps_per_s": num_envs * steps / best}
+    course_bytes = base.stack.device_bytes() if base.num_courses > 1 else base.world.camera.tex_data.nbytes
+    return {"num_envs": num_envs, "backend": backend, "randomization": randomization, "steps": steps, "courses": base.num_courses,
+            "env_overrides": list(overrides), "build_s": build_s, "course_arrays_mb": course_bytes / 2**20,
+            "process_peak_rss_mb": peak_rss_mb(), "compile_s": compile_s, "seconds": best, "env_steps_per_s": num_envs * steps / best}
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory (host RAM; on CPU also the device's), MiB."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def ppo_throughput(cfg, chunks: int = 3) -> dict:
@@ -133,7 +155,7 @@ def side_by_side(cfg) -> dict:
 
     rollout = eval_lib.make_rollout(env, policy, cfg.eval.seeds, cfg.eval.max_steps, cfg.eval.trajectory_stride)
     episodes = jax.device_get(jax.jit(rollout)(peer["params"][1], jax.random.PRNGKey(12345)))
-    brax_eval = eval_lib.summarize(episodes, env)
+    brax_eval = eval_lib.summarize(episodes, env.world)
     theirs = {"wall_clock_s": peer["wall_clock_s"], "env_steps_per_s": peer["env_steps_per_s"],
               "progress_median": brax_eval["progress_median"], "lap_completion_rate": brax_eval["lap_completion_rate"]}
     return {"mjxlab": ours, "brax": theirs, "throughput_ratio": ours["env_steps_per_s"] / max(theirs["env_steps_per_s"], 1e-9),
@@ -150,12 +172,18 @@ def main(argv: list[str]) -> int:
         ap.add_argument("--backend", default="mjx")
         ap.add_argument("--steps", type=int, default=100)
         ap.add_argument("--no-randomization", action="store_true")
+        ap.add_argument("--courses", default="1", help="course counts to compare, e.g. 1,64 (N > 1: generated seeds 0..N-1)")
+        ap.add_argument("items", nargs="*", help="env config overrides key=value (e.g. texel_mm=10)")
         args = ap.parse_args(rest)
-        record = {**record_header(argv), "benchmark": "lane_env", "results": []}
-        for n in args.envs.split(","):
-            r = env_throughput(int(n), args.backend, args.steps, not args.no_randomization)
-            print(f"{r['num_envs']:>6} envs  {r['env_steps_per_s']:>12,.0f} env-steps/s  (compile {r['compile_s']:.0f} s)", flush=True)
-            record["results"].append(r)
+        record = {**record_header(argv), "benchmark": "lane_env", "load_average_start": provenance.loadavg(), "results": []}
+        for count in args.courses.split(","):
+            for n in args.envs.split(","):
+                r = env_throughput(int(n), args.backend, args.steps, not args.no_randomization, int(count), tuple(args.items))
+                print(f"{r['num_envs']:>6} envs {r['courses']:>3} course(s) {r['env_steps_per_s']:>12,.0f} env-steps/s  "
+                      f"(course arrays {r['course_arrays_mb']:.0f} MiB, peak RSS {r['process_peak_rss_mb']:.0f} MiB, "
+                      f"build {r['build_s']:.0f} s, compile {r['compile_s']:.0f} s)", flush=True)
+                record["results"].append(r)
+                record["load_average_end"] = provenance.loadavg()
             if args.out:  # written after each size, so a run cut short keeps what it measured
                 args.out.parent.mkdir(parents=True, exist_ok=True)
                 args.out.write_text(json.dumps(record, indent=1))

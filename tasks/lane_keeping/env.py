@@ -8,6 +8,12 @@ in [-1, 1]; the executed RoBIOS command is `VWSetSpeed(150, int(limit * tanh u))
 evaluation and export drive at `steer_limit_end_deg`. The limit also scales the reward's steering
 cost. Reward, progress and termination are the seed's (`lanesim.rules`).
 
+Courses: `env.track` (one file) or `env.tracks` (a distribution, `courses.py`). With several,
+each env draws its course uniformly at every reset (`info["course"]`); their textures, boxes and
+spawn catalogues are stacked on the device (`lanesim.world.CourseStack`), so one program drives
+them all. One course takes the single-track path (no draw, its own texture constants), so
+`env.track` runs are what they were.
+
 The env splits `step` into `advance` (physics + rules) and `observe` (render), so
 `mjxlab.envs.AutoReset` can respawn finished robots before rendering: one render per step.
 """
@@ -16,7 +22,6 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -27,15 +32,19 @@ from mjxlab.rl.ppo import linear_schedule
 from mjxlab_deploy.lanesim import rules
 from mjxlab_deploy.lanesim.camera import CameraSpec
 from mjxlab_deploy.lanesim.kinematics import wheel_speeds
-from mjxlab_deploy.lanesim.world import DomainRandomization, LaneWorld, episode_params, motor_model, steer_command
+from mjxlab_deploy.lanesim.world import CourseStack, DomainRandomization, LaneWorld, episode_params, motor_model, steer_command
 
+from .courses import CourseSpec, TrackSet, course_specs, resolve_track
 from .robot import make_robot
-from .track import DEFAULT_TRACK, TRACKS_DIR
+from .track import DEFAULT_TRACK, TRACKS_DIR  # noqa: F401  (importers of env.DEFAULT_TRACK)
+
+COURSE_STREAM = 0x636F  # fold_in tag of the reset key's course draw (several courses only: one course draws nothing)
 
 
 @dataclass(frozen=True)
 class LaneEnvConfig:
     track: str = "default"  # a track file, or the name of one shipped in tasks/lane_keeping/tracks/
+    tracks: TrackSet = field(default_factory=TrackSet)  # a distribution of courses (courses.py); empty: `track` alone
     backend: str = "mjx"  # mjx | kinematic
     forward_speed_mm_s: float = 150.0
     control_period_ms: float = 100.0
@@ -54,30 +63,32 @@ class LaneEnvConfig:
     randomization: DomainRandomization = field(default_factory=DomainRandomization)
 
 
-def resolve_track(name: str) -> Path:
-    if name == "default":
-        return DEFAULT_TRACK
-    path = Path(name)
-    if path.is_file():
-        return path
-    shipped = TRACKS_DIR / (name if name.endswith(".json") else f"{name}.json")
-    if shipped.is_file():
-        return shipped
-    available = sorted(p.stem for p in TRACKS_DIR.glob("*.json"))
-    raise FileNotFoundError(f"env.track={name!r}: no such file, and no shipped track of that name (shipped: {', '.join(available)})")
-
-
 class LaneKeepingEnv(PixelEnv):
-    def __init__(self, cfg: LaneEnvConfig, max_steps: int | None = None):
+    """The lane env on the config's course(s), or on `courses` (evaluation's held-out set).
+
+    `max_steps`: the episode cap (default `cfg.max_steps`), or one cap per course (evaluation:
+    `courses.lap_step_cap`)."""
+
+    def __init__(self, cfg: LaneEnvConfig, max_steps: int | tuple[int, ...] | None = None,
+                 courses: tuple[CourseSpec, ...] | None = None):
         self.cfg = cfg
-        self.max_steps = max_steps or cfg.max_steps
-        self.world = LaneWorld.from_track(resolve_track(cfg.track), cfg.camera, cfg.texel_mm)
+        self.course_specs = courses or course_specs(cfg.track, cfg.tracks)
+        self.courses = [LaneWorld.from_track(spec.load(), cfg.camera, cfg.texel_mm) for spec in self.course_specs]
+        self.world = self.courses[0]  # the course of a one-course env (LaneSim, export, video)
+        self.num_courses = len(self.courses)
+        self.stack = CourseStack.from_worlds(self.courses)
+        caps = max_steps or cfg.max_steps
+        self.step_caps = tuple(caps) if isinstance(caps, tuple) else (int(caps),) * self.num_courses
+        if len(self.step_caps) != self.num_courses:
+            raise ValueError(f"max_steps gives {len(self.step_caps)} caps for {self.num_courses} courses")
+        self.max_steps = max(self.step_caps)
         self.robot = make_robot(cfg.backend, cfg.control_period_ms / 1000.0)
-        self.consts = self.world.camera.constants(jnp)
-        geo = self.world.geometry
+        self.consts = self.world.camera.constants(jnp) if self.num_courses == 1 else self.stack.constants(jnp)
+        geo = self.stack.geometry  # one course: its lanes, as LaneWorld stacks them
         self.geometry = type(geo)(*(jnp.asarray(a) for a in (geo.corners, geo.centroids, geo.intersection, geo.num_boxes)))
-        self.spawns = jnp.asarray(self.world.spawns, jnp.float32)
-        self.num_spawns = len(self.world.spawns)
+        self.spawns = jnp.asarray(self.stack.spawns, jnp.float32)  # [C, S_max, 5]
+        self.course_num_spawns = jnp.asarray(self.stack.num_spawns)
+        self.num_spawns = len(self.world.spawns)  # of course 0
         self.queue_len = cfg.randomization.max_latency_steps + 1
 
     @property
@@ -93,20 +104,28 @@ class LaneKeepingEnv(PixelEnv):
         return self.cfg.backend
 
     # --- reset
-    def initial(self, rng: jax.Array, spawn_index: jax.Array | None = None) -> State:
+    def initial(self, rng: jax.Array, spawn_index: jax.Array | None = None, course_index: jax.Array | None = None) -> State:
+        """A fresh episode: on `course_index` (default: drawn uniformly, or course 0 when the spawn
+        is given) from spawn `spawn_index` of that course's catalogue (default: drawn uniformly)."""
+        if course_index is None:
+            drawn = spawn_index is None and self.num_courses > 1
+            course_index = jax.random.randint(jax.random.fold_in(rng, COURSE_STREAM), (), 0, self.num_courses) if drawn else 0
+        course = jnp.asarray(course_index, jnp.int32)
         rng, spawn_rng, jitter_rng, dr_rng, noise_rng = jax.random.split(rng, 5)
         if spawn_index is None:
-            spawn_index = jax.random.randint(spawn_rng, (), 0, self.num_spawns)
-        x, y, phi, box_id, lane = self.spawns[spawn_index]
+            count = self.num_spawns if self.num_courses == 1 else self.course_num_spawns[course]
+            spawn_index = jax.random.randint(spawn_rng, (), 0, count)
+        x, y, phi, box_id, lane = self.spawns[course, spawn_index]
         jitter = jax.random.uniform(jitter_rng, (3,), minval=-1.0, maxval=1.0)
         x = x + jitter[0] * self.cfg.spawn_jitter_mm
         y = y + jitter[1] * self.cfg.spawn_jitter_mm
         yaw = jnp.deg2rad(phi + jitter[2] * self.cfg.spawn_jitter_deg)
         lane = lane.astype(jnp.int32)
         params = episode_params(jnp, jax.random.uniform(dr_rng, (DomainRandomization.NUM_DRAWS,)), self.cfg.randomization, self.cfg.camera)
-        num_boxes = self.geometry.num_boxes[lane]
+        num_boxes = self.geometry.num_boxes[self.stack.geometry_row(course, lane)]
         info = dict(
             rules=rules.rule_state(jnp, box_id.astype(jnp.int32), x, y, num_boxes),
+            course=course,
             lane=lane,
             spawn=jnp.asarray(spawn_index, jnp.int32),
             params=params,
@@ -138,8 +157,8 @@ class LaneKeepingEnv(PixelEnv):
         left, right = wheel_speeds(jnp, lin, ang, motor_model(info["params"]))
         pipeline_state = self.robot.step(state.pipeline_state, left, right, info["params"]["friction"])
         x, y, yaw = self.robot.pose(pipeline_state)
-        geo = self.geometry.select(jnp, info["lane"])
-        rs, reward, done, r_info = rules.step(jnp, info["rules"], geo, x, y, jnp.rad2deg(yaw), steer, limit, self.max_steps)
+        geo = self.geometry.select(jnp, self.stack.geometry_row(info["course"], info["lane"]))
+        rs, reward, done, r_info = rules.step(jnp, info["rules"], geo, x, y, jnp.rad2deg(yaw), steer, limit, self.step_cap(info["course"]))
         episode_return = info["episode_return"] + reward
         metrics = dict(
             state.metrics,  # keep keys that wrappers (e.g. brax's) added
@@ -156,6 +175,12 @@ class LaneKeepingEnv(PixelEnv):
                 "outside": r_info["outside"]}
         return state.replace(pipeline_state=pipeline_state, reward=reward, done=done.astype(jnp.float32), metrics=metrics, info=info)
 
+    def step_cap(self, course: jax.Array):
+        """The episode cap: an int when every course has the same, else course's own."""
+        if len(set(self.step_caps)) == 1:
+            return self.step_caps[0]
+        return jnp.asarray(self.step_caps, jnp.int32)[course]
+
     def steering_limit(self, progress: jax.Array) -> jax.Array:
         """deg/s at training progress p (the curriculum; p = 1 after training)."""
         c = self.cfg
@@ -167,11 +192,13 @@ class LaneKeepingEnv(PixelEnv):
         info = state.info
         seed = info["noise_seed"] ^ (info["frame"] * jnp.uint32(2654435761))
         params = jax.tree.map(lambda a: a[None], info["params"])
-        return self.world.observe(jnp, self.consts, x[None], y[None], yaw[None], params, seed[None])[0]
+        if self.num_courses == 1:
+            return self.world.observe(jnp, self.consts, x[None], y[None], yaw[None], params, seed[None])[0]
+        return self.stack.observe(jnp, self.consts, info["course"][None], x[None], y[None], yaw[None], params, seed[None])[0]
 
-    def reset_at(self, rng: jax.Array, spawn_index: jax.Array) -> State:
-        """Reset at a given spawn of the catalogue (evaluation)."""
-        state = self.initial(rng, spawn_index)
+    def reset_at(self, rng: jax.Array, spawn_index: jax.Array, course_index: jax.Array | int = 0) -> State:
+        """Reset at a given spawn of course `course_index`'s catalogue (evaluation)."""
+        state = self.initial(rng, spawn_index, course_index)
         return state.replace(obs=self.observe(state))
 
     def pose(self, state: State):
@@ -180,8 +207,12 @@ class LaneKeepingEnv(PixelEnv):
 
 
 @functools.lru_cache(maxsize=8)
-def make_env(cfg: LaneEnvConfig, max_steps: int | None = None) -> LaneKeepingEnv:
+def make_env(cfg: LaneEnvConfig, max_steps: int | tuple[int, ...] | None = None,
+             courses: tuple[CourseSpec, ...] | None = None) -> LaneKeepingEnv:
     """The env of a config, built once per process (rasterising the track's texture pyramid is
     the slow part; training, evaluation, restore and export of one run share it)."""
-    return LaneKeepingEnv(cfg, max_steps)
+    return LaneKeepingEnv(cfg, max_steps, courses)
+
+
+__all__ = ["LaneEnvConfig", "LaneKeepingEnv", "make_env", "resolve_track", "CourseSpec", "TrackSet"]
 

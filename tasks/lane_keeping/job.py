@@ -1,4 +1,11 @@
-"""The lane-keeping job: config, `train` (PPO, seeds vmapped) and `evaluate` for the CLI."""
+"""The lane-keeping job: config, `train` (PPO, seeds vmapped) and `evaluate` for the CLI.
+
+A run on several courses (`env.tracks`, courses.py) writes the courses it trained on to
+`courses.json` in its directory, and its evaluations during and after training drive the first
+`eval.train_courses` of them. `mjxlab eval RUN --tracks FILE... --generate 1000-1031` evaluates on
+held-out courses (generated seeds the run trained on are refused): per-course and pooled figures,
+departures by segment type, and a gallery of trajectories, one panel per course.
+"""
 
 from __future__ import annotations
 
@@ -22,7 +29,9 @@ from mjxlab.run import plots
 from mjxlab.run.checkpoint import BEST, Checkpointer, parse_selector
 from mjxlab.run.rundir import RunDir
 
+from . import courses as courses_lib
 from . import evaluate as eval_lib
+from .courses import CourseSpec
 from .env import LaneEnvConfig, LaneKeepingEnv, make_env
 
 
@@ -50,6 +59,8 @@ class EvalRequest:
     """`mjxlab eval RUN` of a lane_keeping run: every trained seed over the spawn catalogue."""
 
     track: str = option("", "another track file (default: the run's track)")
+    tracks: tuple[str, ...] = option((), "held-out track files (or shipped names): per-course and pooled figures, a gallery")
+    generate: str = option("", "held-out generated courses by seed, e.g. 1000-1031 (seeds the run trained on are refused)")
     seeds: int = option(0, "repeats of the spawn catalogue (0: the run's eval.seeds)")
     video: bool = option(True, "write a rollout GIF of seed 0")
     checkpoint: str = option("last", "last, best or a step number")
@@ -73,23 +84,51 @@ def policy_params(state: ppo_lib.TrainState) -> tuple:
     return (state.params, state.obs_stats)
 
 
-def make_evaluator(cfg: Config, repeats: int, track: str | None = None):
-    """A jitted evaluation over spawns x repeats, vmapped over trained seeds."""
-    env = make_env(eval_lib.eval_env_config(cfg.env, cfg.eval, track), max_steps=cfg.eval.max_steps)
+def training_eval_courses(cfg: Config) -> tuple[CourseSpec, ...] | None:
+    """The courses the evaluations during and after training drive: the first eval.train_courses of
+    a run on several courses; None for a run on one track."""
+    if cfg.env.tracks.empty:
+        return None
+    specs = courses_lib.course_specs(cfg.env.track, cfg.env.tracks)
+    return specs[: cfg.eval.train_courses] if cfg.eval.train_courses > 0 else specs
+
+
+def evaluation_courses(run: RunDir, cfg: Config, request: EvalRequest) -> tuple[CourseSpec, ...] | None:
+    """The courses of an evaluation request; None: one track (the run's, or --track)."""
+    if request.tracks or request.generate:
+        if request.track:
+            raise config_lib.ConfigError("eval takes --track (one track) or --tracks/--generate (held-out courses), not both")
+        trained = courses_lib.training_seeds(run.path, cfg.env.tracks)
+        return courses_lib.held_out_specs(tuple(request.tracks), request.generate, trained, cfg.env.tracks.generate.max_lap_m)
+    return None if request.track else training_eval_courses(cfg)
+
+
+def make_evaluator(cfg: Config, repeats: int, track: str | None = None, courses: tuple[CourseSpec, ...] | None = None):
+    """A jitted evaluation over (courses x) spawns x repeats, vmapped over trained seeds. Each
+    course's step cap lets a lap fit (`courses.lap_step_cap`: at least eval.max_steps)."""
+    env_cfg = eval_lib.eval_env_config(cfg.env, cfg.eval, track)
+    specs = courses or courses_lib.course_specs(env_cfg.track, env_cfg.tracks)
+    caps = tuple(courses_lib.lap_step_cap(spec.load(), cfg.eval.max_steps, cfg.env.forward_speed_mm_s, cfg.env.control_period_ms)
+                 for spec in specs)
+    env = make_env(env_cfg, max_steps=caps if courses else caps[0], courses=courses)
     policy = policy_head(cfg).deterministic
-    rollout = eval_lib.make_rollout(env, policy, repeats, cfg.eval.max_steps, cfg.eval.trajectory_stride)
+    rollout = eval_lib.make_rollout(env, policy, repeats, env.max_steps, cfg.eval.trajectory_stride)
     return env, policy, jax.jit(jax.vmap(rollout))
 
 
 def train(cfg: Config, run: RunDir, resume: bool = False) -> dict:
     env, ppo = build_ppo(cfg)
-    eval_env, _, periodic = make_evaluator(cfg, cfg.eval.periodic_seeds)
+    if parallel.is_primary():  # which courses it trained on, for held-out evaluation
+        record = courses_lib.course_record(env.course_specs, [w.track for w in env.courses])
+        (run.path / courses_lib.COURSES_FILE).write_text(json.dumps(record, indent=1))
+    eval_courses = training_eval_courses(cfg)
+    eval_env, _, periodic = make_evaluator(cfg, cfg.eval.periodic_seeds, courses=eval_courses)
     seeds = cfg.loop.num_seeds
 
     def periodic_eval(state, chunk_index):
         params = parallel.host_readable(policy_params(state))
         episodes = jax.device_get(periodic(params, jax.random.split(jax.random.PRNGKey(chunk_index), seeds)))
-        per_seed = [eval_lib.summarize({k: v[i] for k, v in episodes.items()}, eval_env) for i in range(seeds)]
+        per_seed = [eval_lib.summarize_env({k: v[i] for k, v in episodes.items()}, eval_env) for i in range(seeds)]
         progress = [s["progress_median"] for s in per_seed]
         laps = [s["lap_completion_rate"] for s in per_seed]
         return {
@@ -107,7 +146,7 @@ def train(cfg: Config, run: RunDir, resume: bool = False) -> dict:
     if not parallel.is_primary():
         return summary  # several hosts: the first writes the plots, the evaluation and the export
     print("plots: " + ", ".join(str(p) for p in plots.learning_curves(run)), flush=True)
-    final = make_evaluator(cfg, cfg.eval.seeds)  # compiled once for both evaluations
+    final = make_evaluator(cfg, cfg.eval.seeds, courses=eval_courses)  # compiled once for both evaluations
     summary["final_eval"] = evaluate(run, state=state, cfg=cfg, step=summary.get("env_steps"), evaluator=final)
     best = checkpoint_meta(run, "best")
     if best.get("env_steps") is not None and best["env_steps"] != summary.get("env_steps"):
@@ -178,12 +217,15 @@ def evaluate(run: RunDir, request: EvalRequest = EvalRequest(), state: ppo_lib.T
         cfg = replace(cfg, eval=replace(cfg.eval, seeds=request.seeds))
     track = request.track or None
     which = "last" if state is not None else parse_selector(request.checkpoint)
-    env, policy, rollout = evaluator or make_evaluator(cfg, cfg.eval.seeds, track)
+    courses = evaluation_courses(run, cfg, request)
+    env, policy, rollout = evaluator or make_evaluator(cfg, cfg.eval.seeds, track, courses)
     if state is not None:
         params = policy_params(state)
     else:
         params = restore_policies(run, cfg, checkpoint=which)
         step = checkpoint_meta(run, which).get("env_steps")
+    if courses is not None:
+        return evaluate_courses(run, cfg, request, env, policy, rollout, params, which, step)
     num_seeds = jax.tree.leaves(params)[0].shape[0]
     track_name = Path(str(env.world.track.source)).stem
     out = run.eval / (f"{which}-{track_name}" + (f"-x{request.seeds}" if request.seeds else ""))
@@ -194,11 +236,11 @@ def evaluate(run: RunDir, request: EvalRequest = EvalRequest(), state: ppo_lib.T
     per_seed = []
     for i in range(num_seeds):
         one = {k: v[i] for k, v in episodes.items()}
-        summary = eval_lib.summarize(one, env)
+        summary = eval_lib.summarize(one, env.world)
         per_seed.append(summary)
-        eval_lib.write_report(summary, one, env, out, tag=f"seed{i}")
+        eval_lib.write_report(summary, one, env.world, out, tag=f"seed{i}")
     pooled = {k: np.concatenate([v[i] for i in range(num_seeds)]) for k, v in episodes.items()}
-    overall = eval_lib.summarize(pooled, env)
+    overall = eval_lib.summarize(pooled, env.world)
     overall["per_seed_progress_median"] = [s["progress_median"] for s in per_seed]
     overall["per_seed_lap_completion_rate"] = [s["lap_completion_rate"] for s in per_seed]
     overall.update(track=str(env.world.track.source), checkpoint=which, env_steps=step, eval_dir=str(out),
@@ -214,3 +256,45 @@ def evaluate(run: RunDir, request: EvalRequest = EvalRequest(), state: ppo_lib.T
               else f"  video: {frames} frames at {eval_lib.GIF_FRAME_MS} ms (spawn 0)", flush=True)
     print(f"  written: {out}/", flush=True)
     return {k: v for k, v in overall.items() if not k.endswith("failure_histogram")}
+
+
+def evaluate_courses(run: RunDir, cfg: Config, request: EvalRequest, env: LaneKeepingEnv, policy, rollout, params,
+                     which: str, step: int | None) -> dict:
+    """Evaluation on several courses (`evaluate` with --tracks/--generate, or a run on a course set):
+    writes eval/<checkpoint>-courses-<label>/ (`summary.json`: pooled over seeds and courses, with
+    `per_course`; `seedI_episodes.json`; `gallery.png`, seed 0's trajectories, one panel per course)."""
+    names = [spec.name for spec in env.course_specs]
+    identity = lambda spec: spec.seed if spec.seed is not None else str(Path(spec.file).resolve())  # noqa: E731
+    trained = {identity(spec) for spec in courses_lib.course_specs(cfg.env.track, cfg.env.tracks)}
+    label = courses_lib.courses_label(env.course_specs)
+    out = run.eval / (f"{which}-courses-{label}" + (f"-x{request.seeds}" if request.seeds else ""))
+    num_seeds = jax.tree.leaves(params)[0].shape[0]
+    spawns = sum(len(w.spawns) for w in env.courses)
+    at = f" (env_steps {step:,})" if isinstance(step, int) else ""
+    print(f"evaluating checkpoint {which}{at} on {env.num_courses} course(s) {label}: {spawns} spawns x {cfg.eval.seeds} repeat(s) x "
+          f"{num_seeds} seed(s), deterministic policy, up to {min(env.step_caps)}-{max(env.step_caps)} steps (a lap fits) ...", flush=True)
+    episodes = jax.device_get(rollout(params, jax.random.split(jax.random.PRNGKey(12345), num_seeds)))
+    per_seed = []
+    for i in range(num_seeds):
+        one = {k: v[i] for k, v in episodes.items()}
+        per_seed.append(eval_lib.summarize_courses(one, env.courses, names))
+        eval_lib.write_episodes(one, out / f"seed{i}_episodes.json")
+    pooled = {k: np.concatenate([v[i] for i in range(num_seeds)]) for k, v in episodes.items()}
+    overall = eval_lib.summarize_courses(pooled, env.courses, names)
+    for figures, spec, cap in zip(overall["per_course"], env.course_specs, env.step_caps):
+        figures.update(step_cap=cap, trained_on=identity(spec) in trained)
+    overall["per_seed_progress_median"] = [s["progress_median"] for s in per_seed]
+    overall["per_seed_lap_completion_rate"] = [s["lap_completion_rate"] for s in per_seed]
+    overall.update(courses_label=label, checkpoint=which, env_steps=step, eval_dir=str(out), headline=headline(overall))
+    gallery = out / "gallery.png"
+    eval_lib.plot_course_gallery(env.courses, {k: v[0] for k, v in episodes.items()}, per_seed[0], gallery)
+    overall["gallery"] = str(gallery)
+    (out / "summary.json").write_text(json.dumps(overall, indent=1))
+    for c in overall["per_course"]:
+        laps = round(c["lap_completion_rate"] * c["episodes"])
+        print(f"  {c['course']:>14}: progress median {c['progress_median']:.3f}, laps {laps}/{c['episodes']}"
+              + (" (trained on)" if c["trained_on"] else ""), flush=True)
+    types = ", ".join(f"{t} {overall[f'departures/{t}']}" for t in eval_lib.SEGMENT_TYPES if overall[f"departures/{t}"])
+    print(f"  pooled: {overall['headline']}; failures by segment: {types or 'none'}", flush=True)
+    print(f"  written: {out}/ (gallery.png)", flush=True)
+    return overall

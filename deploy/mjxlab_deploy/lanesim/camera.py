@@ -68,6 +68,7 @@ class CameraModel:
         l0 = np.clip(np.floor(lod), 0, n_levels - 1).astype(np.int32)
         l1 = np.clip(l0 + 1, 0, n_levels - 1).astype(np.int32)
         self.level_blend = np.clip(lod - l0, 0.0, 1.0).astype(np.float32)
+        self.level_index = (l0, l1)  # per pixel: the two mip levels blended (the same for every texture of this texel and depth)
         self.levels = []
         for lv in (l0, l1):
             self.levels.append(
@@ -142,11 +143,15 @@ def _sample_level(xp, tex, gx, gy, origin, offset, rows, cols, scale):
     return top + (bottom - top) * fv
 
 
-def render_floor(xp, consts: dict, model: CameraModel, x, y, yaw, cam_height, pitch):
-    """Linear floor brightness seen by robots at (x, y, yaw): [B, H*W] in [0, 1]."""
+def render_floor(xp, consts: dict, model: CameraModel, x, y, yaw, cam_height, pitch, origin=None):
+    """Linear floor brightness seen by robots at (x, y, yaw): [B, H*W] in [0, 1].
+
+    `origin` (x, y) of the texture, each a scalar or [B, 1] (robots on different courses' textures,
+    `world.CourseStack`); default: the model's texture's.
+    """
     spec = model.spec
     gx, gy, hit = ground_points(xp, consts["ray_a"], consts["ray_b"], x, y, yaw, cam_height, pitch, spec)
-    origin = model.texture.origin
+    origin = model.texture.origin if origin is None else origin
     s0 = _sample_level(xp, consts["tex"], gx, gy, origin, consts["offset0"], consts["rows0"], consts["cols0"], consts["scale0"])
     s1 = _sample_level(xp, consts["tex"], gx, gy, origin, consts["offset1"], consts["rows1"], consts["cols1"], consts["scale1"])
     floor = s0 + (s1 - s0) * consts["blend"]

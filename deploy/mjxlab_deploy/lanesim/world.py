@@ -107,11 +107,89 @@ class LaneWorld:
 
     def observe(self, xp, consts: dict, x, y, yaw_rad, params: dict, noise_seed):
         """Camera frames [B, 1, H, W] float32 in [0, 1] of robots at (x, y, yaw), one per row."""
-        spec = self.camera.spec
-        col = lambda a: xp.asarray(a)[..., None]  # noqa: E731
-        floor = render_floor(xp, consts, self.camera, col(x), col(y), col(yaw_rad), col(params["cam_height"]), col(params["cam_pitch"]))
-        img = photometric(xp, consts, spec, floor, photometric_params(params, col), col(noise_seed))
-        return img.reshape(img.shape[:-1] + (1, spec.height, spec.width)).astype(xp.float32)
+        return camera_frames(xp, consts, self.camera, x, y, yaw_rad, params, noise_seed)
+
+
+def camera_frames(xp, consts: dict, camera: CameraModel, x, y, yaw_rad, params: dict, noise_seed, origin=None):
+    """Frames [B, 1, H, W] of robots at (x, y, yaw): floor render, then the photometric model."""
+    spec = camera.spec
+    col = lambda a: xp.asarray(a)[..., None]  # noqa: E731
+    floor = render_floor(xp, consts, camera, col(x), col(y), col(yaw_rad), col(params["cam_height"]), col(params["cam_pitch"]), origin)
+    img = photometric(xp, consts, spec, floor, photometric_params(params, col), col(noise_seed))
+    return img.reshape(img.shape[:-1] + (1, spec.height, spec.width)).astype(xp.float32)
+
+
+PER_COURSE_LEVEL_KEYS = tuple(f"{name}{k}" for k in (0, 1) for name in ("offset", "rows", "cols"))
+
+
+@dataclass
+class CourseStack:
+    """Several tracks in one set of arrays, so that one program drives robots on any of them.
+
+    Textures are concatenated into one flat array; per course and pixel, the offsets and sizes of
+    the two mip levels the pixel blends (`CameraModel.level_index`, the same for every texture of
+    one texel size and depth). Boxes of every (course, lane) are stacked with `LaneGeometry.stack`
+    (course c's lane l is row c * L + l, lanes padded with FAR_BOX); spawn catalogues are padded
+    to the longest (rows past a course's count repeat its first spawn, never drawn).
+    """
+
+    worlds: list[LaneWorld]
+    geometry: LaneGeometry  # [C * L, N_max, ...]
+    spawns: np.ndarray  # [C, S_max, 5]
+    num_spawns: np.ndarray  # [C] int32
+    lane_names: list[str]
+
+    @classmethod
+    def from_worlds(cls, worlds: list[LaneWorld]) -> "CourseStack":
+        first = worlds[0]
+        for w in worlds[1:]:
+            if w.lane_names != first.lane_names:
+                raise ValueError(f"courses {first.track.name!r} and {w.track.name!r} have different lanes "
+                                 f"({first.lane_names} vs {w.lane_names}); every course of a set needs the same lane names")
+            if (w.camera.texture.texel, len(w.camera.texture.levels)) != (first.camera.texture.texel, len(first.camera.texture.levels)):
+                raise ValueError("every course of a set must be rasterised at one texel size and mip depth")
+        geometry = LaneGeometry.stack([w.track.boxes(n) for w in worlds for n in w.lane_names])
+        s_max = max(len(w.spawns) for w in worlds)
+        spawns = np.stack([np.concatenate([w.spawns, np.repeat(w.spawns[:1], s_max - len(w.spawns), 0)]) for w in worlds])
+        return cls(worlds, geometry, spawns, np.array([len(w.spawns) for w in worlds], np.int32), list(first.lane_names))
+
+    @property
+    def camera(self) -> CameraModel:
+        return self.worlds[0].camera  # rays, pixel mip levels, blend: shared by every course
+
+    def geometry_row(self, course, lane):
+        return course * len(self.lane_names) + lane
+
+    def constants(self, xp) -> dict:
+        """`CameraModel.constants` for every course: `tex` all textures; offset/rows/cols{k} [C, P]; origin [C, 2]."""
+        consts = {k: v for k, v in self.camera.constants(np).items() if k not in PER_COURSE_LEVEL_KEYS and k != "tex"}
+        sizes = [len(w.camera.tex_data) for w in self.worlds]
+        if sum(sizes) >= 2**31:
+            raise ValueError(f"{len(self.worlds)} course textures hold {sum(sizes):,} texels, more than int32 offsets reach; "
+                             "use fewer courses or a coarser env.texel_mm")
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        consts["tex"] = np.concatenate([w.camera.tex_data for w in self.worlds])
+        level_sizes = [np.array([lv.shape for lv in w.camera.texture.levels], np.int64) for w in self.worlds]  # [L, 2] each
+        level_starts = [np.concatenate([[0], np.cumsum(sz[:, 0] * sz[:, 1])[:-1]]) for sz in level_sizes]  # as FloorTexture.flat
+        for k, level in enumerate(self.camera.level_index):
+            consts[f"offset{k}"] = np.stack([start + ls[level] for start, ls in zip(starts, level_starts)]).astype(np.int32)
+            consts[f"rows{k}"] = np.stack([sz[level, 0] for sz in level_sizes]).astype(np.int32)
+            consts[f"cols{k}"] = np.stack([sz[level, 1] for sz in level_sizes]).astype(np.int32)
+        consts["origin"] = np.array([w.camera.texture.origin for w in self.worlds], np.float32)
+        return {k: xp.asarray(v) for k, v in consts.items()}
+
+    def observe(self, xp, consts: dict, course, x, y, yaw_rad, params: dict, noise_seed):
+        """Camera frames [B, 1, H, W] of robots at (x, y, yaw) on courses `course` [B]."""
+        course = xp.asarray(course)
+        own = {**consts, **{k: consts[k][course] for k in PER_COURSE_LEVEL_KEYS}}
+        origin = consts["origin"][course]
+        return camera_frames(xp, own, self.camera, x, y, yaw_rad, params, noise_seed, (origin[:, 0:1], origin[:, 1:2]))
+
+    def device_bytes(self) -> int:
+        """Bytes of the stacked arrays a device holds (textures, level tables, boxes, spawns)."""
+        geo = sum(np.asarray(a).nbytes for a in (self.geometry.corners, self.geometry.centroids, self.geometry.intersection))
+        return int(sum(w.camera.tex_data.nbytes for w in self.worlds) + geo + self.spawns.astype(np.float32).nbytes
+                   + 6 * len(self.worlds) * self.camera.ray_a.size * 4)
 
 
 def steer_command(xp, action, limit_deg, quantize: bool = True):
