@@ -224,13 +224,13 @@ def run_loop(
                 cmd = last_safe if status == HOLD else home
             t2 = time.perf_counter()
             arm.set_joints(cmd)
-            t3 = time.perf_counter()
+            t3, wall_end = time.perf_counter(), time.time()
             if good:
                 last_safe = cmd
             label = ERROR if status == HOLD and res.reply is not None else status
             statuses[label] += 1
             if telemetry is not None:
-                telemetry.write(_row(n, label, res, cmd, t0, t1, t2, t3))
+                telemetry.write(_row(n, label, res, cmd, t0, t1, t2, t3, wall_end))
             arm.step(period)
             n += 1
             if status == HOME:
@@ -287,11 +287,12 @@ def reply_ms(res: BrainResult) -> float:
     return res.round_trip_ms - timing["transfer_ms"] - timing["server_ms"]
 
 
-def _row(n: int, status: str, res: BrainResult, cmd: np.ndarray, t0: float, t1: float, t2: float, t3: float) -> dict[str, object]:
+def _row(n: int, status: str, res: BrainResult, cmd: np.ndarray, t0: float, t1: float, t2: float, t3: float,
+         wall_end: float) -> dict[str, object]:
     timing = dict(res.reply.timing) if res.reply is not None else {}
     row: dict[str, object] = {
         "frame_id": n,
-        "wall_time": f"{time.time():.6f}",
+        "wall_time": f"{wall_end:.6f}",  # when the frame ended (t3): start = wall_time - total_ms
         "status": status,
         "capture_ms": _ms(t1 - t0),
         "encode_ms": res.encode_ms,
