@@ -59,6 +59,14 @@ class LaneEnvConfig:
     steer_limit_start_deg: float = 45.0
     steer_limit_end_deg: float = 90.0
     steer_limit_ramp_end: float = 0.10
+    # End an episode after this many control steps without reaching the next progress box (0: never,
+    # the seed's rules; `lanesim.rules` says why one would). Leave room for the longest gap between
+    # boxes, the crossing.
+    stall_limit_steps: int = 0
+    # The seed's sparse bonuses (+100 every 20th box counted from the spawn, +1000 for a lap): the
+    # camera cannot tell when they come, so with few envs they dominate the advantages.
+    milestone_reward: float = rules.MILESTONE_REWARD
+    lap_reward: float = rules.LAP_REWARD
     camera: CameraSpec = field(default_factory=CameraSpec)
     randomization: DomainRandomization = field(default_factory=DomainRandomization)
 
@@ -140,7 +148,7 @@ class LaneKeepingEnv(PixelEnv):
             rng=rng,
         )
         metrics = dict(progress=(1.0 / num_boxes).astype(jnp.float32), lap_complete=jnp.zeros(()), stuck=jnp.zeros(()),
-                       departed=jnp.zeros(()), episode_return=jnp.zeros(()), episode_length=jnp.zeros(()),
+                       departed=jnp.zeros(()), stalled=jnp.zeros(()), episode_return=jnp.zeros(()), episode_length=jnp.zeros(()),
                        steer_limit_deg=jnp.asarray(self.cfg.steer_limit_end_deg, jnp.float32))
         pipeline_state = self.robot.init(x, y, yaw, params["friction"])
         obs = jnp.zeros(self.observation_size)
@@ -158,7 +166,8 @@ class LaneKeepingEnv(PixelEnv):
         pipeline_state = self.robot.step(state.pipeline_state, left, right, info["params"]["friction"])
         x, y, yaw = self.robot.pose(pipeline_state)
         geo = self.geometry.select(jnp, self.stack.geometry_row(info["course"], info["lane"]))
-        rs, reward, done, r_info = rules.step(jnp, info["rules"], geo, x, y, jnp.rad2deg(yaw), steer, limit, self.step_cap(info["course"]))
+        rs, reward, done, r_info = rules.step(jnp, info["rules"], geo, x, y, jnp.rad2deg(yaw), steer, limit, self.step_cap(info["course"]),
+                                             self.cfg.stall_limit_steps, self.cfg.milestone_reward, self.cfg.lap_reward)
         episode_return = info["episode_return"] + reward
         metrics = dict(
             state.metrics,  # keep keys that wrappers (e.g. brax's) added
@@ -166,6 +175,7 @@ class LaneKeepingEnv(PixelEnv):
             lap_complete=r_info["lap_complete"].astype(jnp.float32),
             stuck=r_info["stuck"].astype(jnp.float32),
             departed=r_info["departed"].astype(jnp.float32),
+            stalled=r_info["stalled"].astype(jnp.float32),
             episode_return=episode_return,
             episode_length=rs["step"].astype(jnp.float32),
             steer_limit_deg=limit,

@@ -96,6 +96,7 @@ def make_rollout(env: LaneKeepingEnv, policy: PolicyFn, repeats: int, max_steps:
             lap_complete=state.metrics["lap_complete"],
             stuck=state.metrics["stuck"],
             departed=state.metrics["departed"],
+            stalled=state.metrics["stalled"],
             steps=rs["step"],
             n_visited=rs["n_visited"],
             spawn_box=rs["spawn_idx"],
@@ -181,7 +182,7 @@ def segment_counts(ep: dict, world: LaneWorld) -> dict[str, int]:
             successes += int((attempted & _reached(after, ep["spawn_box"][sel], ep["n_visited"][sel], num_boxes[sel])).sum())
         out[f"{name}_attempts"], out[f"{name}_successes"] = attempts, successes
     types = box_segment_types(world)
-    failed = (ep["departed"] > 0.5) | (ep["stuck"] > 0.5)
+    failed = (ep["departed"] > 0.5) | (ep["stuck"] > 0.5) | (ep["stalled"] > 0.5)
     failures = np.zeros(len(SEGMENT_TYPES), np.int64)
     driven = np.zeros(len(SEGMENT_TYPES), np.int64)
     for i in range(len(ep["lane"])):
@@ -220,6 +221,7 @@ def _episode_figures(ep: dict) -> dict:
         "lap_completion_rate": float(np.mean(ep["lap_complete"])),
         "stuck_rate": float(np.mean(ep["stuck"])),
         "departure_termination_rate": float(np.mean(ep["departed"])),
+        "stall_termination_rate": float(np.mean(ep["stalled"])),  # env.stall_limit_steps
         "lane_departures_mean": float(np.mean(ep["departures"])),
         "return_median": float(np.median(ep["episode_return"])),
     }

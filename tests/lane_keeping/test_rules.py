@@ -21,13 +21,14 @@ def straight_lane(n=40, length=100.0, width=400.0, with_intersection=False):
     return LaneGeometry.stack([Boxes(corners, inter, with_intersection)]).select(np, 0)
 
 
-def run(geo, positions, yaws=None, steer=0.0, limit=90.0, spawn=0, max_steps=3000, rs=None):
+def run(geo, positions, yaws=None, steer=0.0, limit=90.0, spawn=0, max_steps=3000, rs=None, stall_limit_steps=0):
     """Step the rules along a list of (x, y) points; returns the list of (reward, done, info)."""
     rs = rs or rules.rule_state(np, spawn, positions[0][0], positions[0][1], geo.num_boxes)
     out = []
     for k, (x, y) in enumerate(positions[1:]):
         yaw = 0.0 if yaws is None else yaws[k]
-        rs, r, d, info = rules.step(np, rs, geo, np.float32(x), np.float32(y), np.float32(yaw), np.float32(steer), np.float32(limit), max_steps)
+        rs, r, d, info = rules.step(np, rs, geo, np.float32(x), np.float32(y), np.float32(yaw), np.float32(steer), np.float32(limit), max_steps,
+                                      stall_limit_steps)
         out.append((float(r), bool(d), info))
     return out, rs
 
@@ -134,3 +135,22 @@ def test_intersection_is_unsigned():
         assert not done and info["in_intersection"] and not info["outside"]
         assert r == pytest.approx(0.6, abs=1e-6)  # neither +5 nor -2 nor -1: shaping only
     assert int(rs2["n_visited"]) == int(rs["n_visited"]) and int(rs2["next_idx"]) == int(rs["next_idx"])
+
+
+def test_stall_rule_is_off_by_default_and_ends_a_loop_round_visited_boxes():
+    geo = straight_lane()
+    # forward from box 0 to box 5 (entered at step 45, x = 510), then back and forth over visited boxes 2-5:
+    # no -2, never stuck, never outside, so under the seed's rules only the step cap ends that
+    ahead = [(50 + 10 * k, 0) for k in range(50)]
+    loop = [(550 - 10 * (k % 30) if (k // 30) % 2 == 0 else 250 + 10 * (k % 30), 0) for k in range(120)]
+    seed_rules, _ = run(geo, ahead + loop)
+    assert not any(d for _, d, _ in seed_rules)
+    assert min(r for r, _, _ in seed_rules[50:]) > -1.0  # nothing worse than the no-progress -1
+    stalled, _ = run(geo, ahead + loop, stall_limit_steps=50)
+    dones = [d for _, d, _ in stalled]
+    assert dones.index(True) == 45 + 50
+    info = stalled[95][2]
+    assert info["stalled"] and not (info["truncated"] or info["departed"] or info["stuck"])
+    # a new box restarts the count: 4 mm per step is a new 100 mm box every 25 steps
+    out, _ = run(geo, [(50 + 4 * k, 0) for k in range(300)], stall_limit_steps=30)
+    assert not any(d for _, d, _ in out)

@@ -13,6 +13,12 @@ follow the seed exactly:
    and the next box centroids; steering cost -0.03 (delta / delta_max)^2; -1 once every 20 steps
    without progress; +1000 and done when every box has been visited (a lap);
 5. the step cap (3000 training, 1500 evaluation) ends the episode on every path.
+
+One rule is ours and off unless asked for (`stall_limit_steps` > 0): an episode also ends after
+that many steps without reaching the next box. Under the seed's rules a robot that turns into the
+wrong arm of the crossing drives round one lobe, through boxes it has already visited, until the
+step cap: thousands of steps that teach nothing and an evaluation that says "no departure".
+The two sparse bonuses (+100, +1000) are arguments, the seed's values by default.
 """
 
 from __future__ import annotations
@@ -84,6 +90,7 @@ def rule_state(xp, spawn_idx, x, y, num_boxes, shape=()):
         stuck_steps=zeros,
         step=zeros,
         last_progress_step=zeros,
+        last_box_step=zeros,
         prev_x=xp.asarray(x, dtype=xp.float32) + xp.zeros(shape, dtype=xp.float32),
         prev_y=xp.asarray(y, dtype=xp.float32) + xp.zeros(shape, dtype=xp.float32),
         has_prev=xp.zeros(shape, dtype=bool),
@@ -121,8 +128,10 @@ def shaping(xp, x, y, yaw_deg, ax, ay, bx, by):
     return MAX_SHAPE * xp.exp(-SHAPE_KD * xp.abs(d)) / (1.0 + (heading_err / HEAD_E0_DEG) ** 2)
 
 
-def step(xp, rs: dict, geo: LaneGeometry, x, y, yaw_deg, steer_cmd_deg, steer_limit_deg, max_steps: int):
-    """One step of the seed's bookkeeping. Returns (new state, reward, done, info)."""
+def step(xp, rs: dict, geo: LaneGeometry, x, y, yaw_deg, steer_cmd_deg, steer_limit_deg, max_steps: int,
+         stall_limit_steps: int = 0, milestone_reward: float = MILESTONE_REWARD, lap_reward: float = LAP_REWARD):
+    """One step of the seed's bookkeeping (plus the stall rule when `stall_limit_steps` > 0).
+    Returns (new state, reward, done, info)."""
     n_boxes = geo.num_boxes
     moved = xp.hypot(x - rs["prev_x"], y - rs["prev_y"])
     stuck_steps = xp.where(rs["has_prev"], xp.where(moved < STUCK_DIST_EPS, rs["stuck_steps"] + 1, 0), rs["stuck_steps"])
@@ -151,22 +160,24 @@ def step(xp, rs: dict, geo: LaneGeometry, x, y, yaw_deg, steer_cmd_deg, steer_li
     no_progress = normal_path & ((rs["step"] - last_progress) >= NO_PROGRESS_STEPS)
     last_progress = xp.where(no_progress, rs["step"], last_progress)
     lap = normal_path & (n_visited >= n_boxes)
+    last_box_step = xp.where(is_next, rs["step"], rs["last_box_step"])
+    stalled = (~is_stuck & (rs["step"] - last_box_step >= stall_limit_steps)) if stall_limit_steps > 0 else xp.zeros_like(lap)
 
     normal_reward = (
         NEXT_BOX_REWARD * is_next
-        + MILESTONE_REWARD * milestone
+        + milestone_reward * milestone
         + WRONG_BOX_PENALTY * wrong
         + score
         + steer_cost
         + NO_PROGRESS_PENALTY * no_progress
-        + LAP_REWARD * lap
+        + lap_reward * lap
     )
     reward = xp.where(is_stuck, STUCK_PENALTY, xp.where(outside, OUTSIDE_STEP_PENALTY, normal_reward))
     outside_steps = xp.where(outside, rs["outside_steps"] + 1, xp.where(normal_path, 0, rs["outside_steps"]))
     step_count = rs["step"] + 1
     departed = outside & (outside_steps >= OUTSIDE_GRACE_STEPS)
     truncated = step_count >= max_steps
-    done = is_stuck | departed | lap | truncated
+    done = is_stuck | departed | lap | truncated | stalled
 
     keep = lambda new, old: xp.where(normal_path, new, old)  # noqa: E731  (stuck/outside paths return early)
     new_rs = dict(
@@ -177,6 +188,7 @@ def step(xp, rs: dict, geo: LaneGeometry, x, y, yaw_deg, steer_cmd_deg, steer_li
         stuck_steps=stuck_steps,
         step=step_count,
         last_progress_step=keep(last_progress, rs["last_progress_step"]),
+        last_box_step=keep(last_box_step, rs["last_box_step"]),
         prev_x=x * xp.ones_like(rs["prev_x"]),
         prev_y=y * xp.ones_like(rs["prev_y"]),
         has_prev=xp.ones_like(rs["has_prev"]),
@@ -186,7 +198,8 @@ def step(xp, rs: dict, geo: LaneGeometry, x, y, yaw_deg, steer_cmd_deg, steer_li
         lap_complete=lap,
         stuck=is_stuck,
         departed=departed,
-        truncated=truncated & ~(is_stuck | departed | lap),
+        truncated=truncated & ~(is_stuck | departed | lap | stalled),
+        stalled=stalled & ~(is_stuck | departed | lap),
         outside=outside,
         in_intersection=in_inter & normal_path,
         failure_box=xp.mod(new_rs["next_idx"] - 1, n_boxes),
