@@ -154,7 +154,7 @@ def final_report(summary: dict, run, wall_s: float) -> str:
         if not isinstance(result, dict):
             continue
         if result.get("same_as_last"):
-            lines.append(f"  best checkpoint: the last one")
+            lines.append("  best checkpoint: the last one")
             continue
         at = f" ({unit} {result['env_steps']:,})" if unit and isinstance(result.get("env_steps"), int) else ""
         lines.append(f"  {name} checkpoint{at}: {_eval_line(result)}")

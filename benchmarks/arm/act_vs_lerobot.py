@@ -111,7 +111,6 @@ def stage_ours(args) -> dict:
     """Our ACT trained with tasks/arm/job.py's functions on WORK/episodes, timed like the peer."""
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     from mjxlab.bc.act import ACT, Normalizer, param_count
     from mjxlab.tasks.arm import demos as demos_lib

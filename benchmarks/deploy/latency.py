@@ -61,7 +61,7 @@ def provenance(argv: list[str]) -> dict:
 # ----- the seed network, exported --------------------------------------------------------------
 def sim_frames(count: int) -> np.ndarray:
     """Camera frames float32 [n,1,120,160] from the lane simulator, weaving from every spawn."""
-    from mjxlab.tasks.lane_keeping.env import DEFAULT_TRACK
+    from mjxlab.tasks.lane_keeping.track import DEFAULT_TRACK
     from mjxlab_deploy.lanesim import LaneSim
 
     sim = LaneSim.from_track_file(DEFAULT_TRACK)

@@ -36,7 +36,6 @@ from mjxlab_deploy.lanesim.world import CourseStack, DomainRandomization, LaneWo
 
 from .courses import CourseSpec, TrackSet, course_specs, resolve_track
 from .robot import make_robot
-from .track import DEFAULT_TRACK, TRACKS_DIR  # noqa: F401  (importers of env.DEFAULT_TRACK)
 
 COURSE_STREAM = 0x636F  # fold_in tag of the reset key's course draw (several courses only: one course draws nothing)
 

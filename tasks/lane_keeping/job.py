@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -232,15 +231,13 @@ def evaluate(run: RunDir, request: EvalRequest = EvalRequest(), state: ppo_lib.T
     at = f" (env_steps {step:,})" if isinstance(step, int) else ""
     print(f"evaluating checkpoint {which}{at} on track {track_name}: {env.num_spawns} spawns x {cfg.eval.seeds} repeat(s) x "
           f"{num_seeds} seed(s), deterministic policy, up to {cfg.eval.max_steps} steps ...", flush=True)
-    episodes = jax.device_get(rollout(params, jax.random.split(jax.random.PRNGKey(12345), num_seeds)))
-    per_seed = []
-    for i in range(num_seeds):
-        one = {k: v[i] for k, v in episodes.items()}
-        summary = eval_lib.summarize(one, env.world)
-        per_seed.append(summary)
-        eval_lib.write_report(summary, one, env.world, out, tag=f"seed{i}")
-    pooled = {k: np.concatenate([v[i] for i in range(num_seeds)]) for k, v in episodes.items()}
-    overall = eval_lib.summarize(pooled, env.world)
+    def summarize(episodes: dict) -> dict:
+        return eval_lib.summarize(episodes, env.world)
+
+    def write(i: int, episodes: dict, summary: dict) -> None:
+        eval_lib.write_report(summary, episodes, env.world, out, tag=f"seed{i}")
+
+    episodes, per_seed, overall = _rollout_per_seed_and_pooled(rollout, params, num_seeds, summarize, write)
     overall["per_seed_progress_median"] = [s["progress_median"] for s in per_seed]
     overall["per_seed_lap_completion_rate"] = [s["lap_completion_rate"] for s in per_seed]
     overall.update(track=str(env.world.track.source), checkpoint=which, env_steps=step, eval_dir=str(out),
@@ -258,6 +255,20 @@ def evaluate(run: RunDir, request: EvalRequest = EvalRequest(), state: ppo_lib.T
     return {k: v for k, v in overall.items() if not k.endswith("failure_histogram")}
 
 
+def _rollout_per_seed_and_pooled(rollout, params, num_seeds: int, summarize, write) -> tuple[dict, list[dict], dict]:
+    """The deterministic eval rollout of every trained seed: each seed summarised and written
+    (`write(i, episodes, summary)`), then the episodes of all seeds pooled and summarised.
+    Returns (episodes [seed, ...], per-seed summaries, pooled summary)."""
+    episodes = jax.device_get(rollout(params, jax.random.split(jax.random.PRNGKey(12345), num_seeds)))
+    per_seed = []
+    for i in range(num_seeds):
+        one = {k: v[i] for k, v in episodes.items()}
+        per_seed.append(summarize(one))
+        write(i, one, per_seed[-1])
+    pooled = {k: np.concatenate([v[i] for i in range(num_seeds)]) for k, v in episodes.items()}
+    return episodes, per_seed, summarize(pooled)
+
+
 def evaluate_courses(run: RunDir, cfg: Config, request: EvalRequest, env: LaneKeepingEnv, policy, rollout, params,
                      which: str, step: int | None) -> dict:
     """Evaluation on several courses (`evaluate` with --tracks/--generate, or a run on a course set):
@@ -273,14 +284,13 @@ def evaluate_courses(run: RunDir, cfg: Config, request: EvalRequest, env: LaneKe
     at = f" (env_steps {step:,})" if isinstance(step, int) else ""
     print(f"evaluating checkpoint {which}{at} on {env.num_courses} course(s) {label}: {spawns} spawns x {cfg.eval.seeds} repeat(s) x "
           f"{num_seeds} seed(s), deterministic policy, up to {min(env.step_caps)}-{max(env.step_caps)} steps (a lap fits) ...", flush=True)
-    episodes = jax.device_get(rollout(params, jax.random.split(jax.random.PRNGKey(12345), num_seeds)))
-    per_seed = []
-    for i in range(num_seeds):
-        one = {k: v[i] for k, v in episodes.items()}
-        per_seed.append(eval_lib.summarize_courses(one, env.courses, names))
-        eval_lib.write_episodes(one, out / f"seed{i}_episodes.json")
-    pooled = {k: np.concatenate([v[i] for i in range(num_seeds)]) for k, v in episodes.items()}
-    overall = eval_lib.summarize_courses(pooled, env.courses, names)
+    def summarize(episodes: dict) -> dict:
+        return eval_lib.summarize_courses(episodes, env.courses, names)
+
+    def write(i: int, episodes: dict, summary: dict) -> None:
+        eval_lib.write_episodes(episodes, out / f"seed{i}_episodes.json")
+
+    episodes, per_seed, overall = _rollout_per_seed_and_pooled(rollout, params, num_seeds, summarize, write)
     for figures, spec, cap in zip(overall["per_course"], env.course_specs, env.step_caps):
         figures.update(step_cap=cap, trained_on=identity(spec) in trained)
     overall["per_seed_progress_median"] = [s["progress_median"] for s in per_seed]

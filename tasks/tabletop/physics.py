@@ -15,7 +15,6 @@ import functools
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 from mujoco import mjx
 
 G = 9.81

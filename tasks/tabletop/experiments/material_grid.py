@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxlab.tasks.tabletop import materials, physics
-from mjxlab.tasks.tabletop.experiments.common import geomspace, subplots, write_csv, write_json
+from mjxlab.tasks.tabletop.experiments.common import subplots, write_csv, write_json
 
 
 @dataclasses.dataclass(frozen=True)
