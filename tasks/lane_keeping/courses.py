@@ -14,9 +14,10 @@ A set resolves to a tuple of `CourseSpec`s (hashable: the env cache's key). `mjx
 generated seeds a run trained on (its config; the run also writes them to `courses.json`) so
 that evaluation can refuse them.
 
-The evaluation step cap must let a lap fit: `lap_step_cap` is max(eval.max_steps,
-ceil(1.25 * longest lane / distance per control step)). The shipped tracks' lanes are short
-enough that 1.25 laps fit the seed's 1500 steps, so their cap stays 1500.
+On a set of courses the evaluation step cap must let a lap fit: `lap_step_cap` is
+max(eval.max_steps, ceil(1.25 * longest lane / distance per control step)). The shipped tracks'
+lanes are short enough that 1.25 laps fit the seed's 1500 steps, so their cap stays 1500. One
+track alone (`env.track`, `eval --track`) is driven for eval.max_steps exactly.
 """
 
 from __future__ import annotations

@@ -103,13 +103,16 @@ def evaluation_courses(run: RunDir, cfg: Config, request: EvalRequest) -> tuple[
 
 
 def make_evaluator(cfg: Config, repeats: int, track: str | None = None, courses: tuple[CourseSpec, ...] | None = None):
-    """A jitted evaluation over (courses x) spawns x repeats, vmapped over trained seeds. Each
-    course's step cap lets a lap fit (`courses.lap_step_cap`: at least eval.max_steps)."""
+    """A jitted evaluation over (courses x) spawns x repeats, vmapped over trained seeds. One track
+    is driven for eval.max_steps; on a set of courses each course's step cap lets a lap fit
+    (`courses.lap_step_cap`: at least eval.max_steps)."""
     env_cfg = eval_lib.eval_env_config(cfg.env, cfg.eval, track)
-    specs = courses or courses_lib.course_specs(env_cfg.track, env_cfg.tracks)
-    caps = tuple(courses_lib.lap_step_cap(spec.load(), cfg.eval.max_steps, cfg.env.forward_speed_mm_s, cfg.env.control_period_ms)
-                 for spec in specs)
-    env = make_env(env_cfg, max_steps=caps if courses else caps[0], courses=courses)
+    if courses:
+        caps = tuple(courses_lib.lap_step_cap(spec.load(), cfg.eval.max_steps, cfg.env.forward_speed_mm_s, cfg.env.control_period_ms)
+                     for spec in courses)
+        env = make_env(env_cfg, max_steps=caps, courses=courses)
+    else:
+        env = make_env(env_cfg, max_steps=cfg.eval.max_steps)
     policy = policy_head(cfg).deterministic
     rollout = eval_lib.make_rollout(env, policy, repeats, env.max_steps, cfg.eval.trajectory_stride)
     return env, policy, jax.jit(jax.vmap(rollout))
