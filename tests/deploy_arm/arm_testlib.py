@@ -137,6 +137,19 @@ def round_trip(sock: socket.socket, jpeg: bytes, frame_id: int, state=(90.0,) * 
     return recv_reply(sock, Limits(), 2.0)
 
 
+def trickle(sock: socket.socket, data: bytes, interval_s: float, stop: threading.Event | None = None) -> None:
+    """A slow-loris peer: sends `data` one byte every `interval_s` until it is all sent, `stop` is
+    set, or the other end hangs up."""
+    stop = stop or threading.Event()
+    for byte in data:
+        if stop.wait(interval_s):
+            return
+        try:
+            sock.send(bytes([byte]))
+        except OSError:
+            return  # the other end hung up
+
+
 def wait_until(predicate: Callable[[], bool], timeout: float = 3.0) -> bool:
     end = time.monotonic() + timeout
     while time.monotonic() < end:

@@ -9,6 +9,7 @@ import threading
 import time
 
 import pytest
+from arm_testlib import trickle
 from hypothesis import given, settings, strategies as st
 
 from mjxlab_deploy.arm import protocol as P
@@ -207,18 +208,8 @@ def test_trickling_peer_hits_the_message_deadline():
     covers the whole message, not each read."""
     a, b = socket.socketpair()
     stop = threading.Event()
-
-    def trickle():
-        data = P.encode_observation(Observation((0.0,) * 5, JPEG6, 0.0, 0))
-        for byte in data:
-            if stop.wait(0.05):
-                return
-            try:
-                a.send(bytes([byte]))
-            except OSError:
-                return
-
-    t = threading.Thread(target=trickle, daemon=True)
+    data = P.encode_observation(Observation((0.0,) * 5, JPEG6, 0.0, 0))
+    t = threading.Thread(target=trickle, args=(a, data, 0.05, stop), daemon=True)
     t.start()
     t0 = time.monotonic()
     with pytest.raises(ProtocolError) as e:

@@ -12,7 +12,7 @@ import tracemalloc
 
 import numpy as np
 import pytest
-from arm_testlib import CHUNK, connect, make_jpeg, round_trip, wait_until
+from arm_testlib import CHUNK, connect, make_jpeg, round_trip, trickle, wait_until
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from mjxlab_deploy.arm import protocol as P
@@ -226,12 +226,7 @@ def test_trickling_client_is_cut_off_at_the_message_deadline(server_factory):
     data = P.encode_observation(Observation((90.0,) * 5, make_jpeg(), 0.0, 0))
     t0 = time.monotonic()
     with connect(server.address) as sock:
-        try:
-            for byte in data[:100]:
-                sock.send(bytes([byte]))
-                time.sleep(0.05)
-        except OSError:
-            pass  # the server hung up on us: expected
+        trickle(sock, data[:100], 0.05)  # until the server hangs up on us
         records.wait_for(lambda m: "timeout reading" in m, timeout=3.0)
     assert time.monotonic() - t0 < 3.0
 

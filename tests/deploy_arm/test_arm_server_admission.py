@@ -24,6 +24,7 @@ from arm_testlib import (
     round_trip,
     send_fuzzed,
     server_error,
+    trickle,
     wait_until,
 )
 
@@ -56,12 +57,7 @@ def test_the_first_message_deadline_also_bounds_a_slow_first_message(server_fact
     data = P.encode_observation(Observation((90.0,) * 5, make_jpeg(), 0.0, 0))
     t0 = time.monotonic()
     with connect(server.address) as slow:
-        try:
-            for byte in data[:200]:
-                slow.send(bytes([byte]))
-                time.sleep(0.02)
-        except OSError:
-            pass  # the server hung up on us
+        trickle(slow, data[:200], 0.02)
         records.wait_for(lambda m: "timeout reading" in m and "before completing a first message" in m)
     assert time.monotonic() - t0 < 2.0
 
@@ -89,17 +85,8 @@ def test_silent_and_slow_connections_cannot_lock_out_a_valid_client(server_facto
     slow = connect(server.address)
     slow_stop = threading.Event()
 
-    def trickle() -> None:
-        data = P.encode_observation(Observation((90.0,) * 5, jpeg, 0.0, 0))
-        for byte in data:
-            if slow_stop.wait(0.1):
-                return
-            try:
-                slow.send(bytes([byte]))
-            except OSError:
-                return
-
-    trickler = threading.Thread(target=trickle, daemon=True)
+    data = P.encode_observation(Observation((90.0,) * 5, jpeg, 0.0, 0))
+    trickler = threading.Thread(target=trickle, args=(slow, data, 0.1, slow_stop), daemon=True)
     trickler.start()
     try:
         t0 = time.monotonic()
