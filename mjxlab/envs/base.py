@@ -23,6 +23,11 @@ class PixelEnv(Env, abc.ABC):
     def observe(self, state: State) -> jax.Array:
         """Render the observation of a state."""
 
+    def initial_after(self, rng: jax.Array, finished: State) -> State:
+        """The next episode's state once `finished` is done (what `AutoReset` starts). By default a
+        fresh `initial`; an env may start from where the last episode failed (the lane env's rewind)."""
+        return self.initial(rng)
+
     def reset(self, rng: jax.Array) -> State:
         state = self.initial(rng)
         return state.replace(obs=self.observe(state))

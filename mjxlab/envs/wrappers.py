@@ -20,7 +20,8 @@ _RESET_KEY = "autoreset_rng"  # AutoReset's own key, for envs that keep none in 
 
 
 class AutoReset(Wrapper):
-    """On `done`, replace the state by a freshly drawn initial one (for one, unbatched env).
+    """On `done`, replace the state by a freshly drawn initial one (for one, unbatched env; a
+    `PixelEnv` chooses it with `initial_after`, seeing the finished episode).
 
     The returned state keeps the finished episode's `reward`, `done` and `metrics`, so a learner
     sees how the episode ended; everything else (physics, bookkeeping, obs) is the new episode's.
@@ -45,7 +46,7 @@ class AutoReset(Wrapper):
         state = state.replace(done=jnp.zeros_like(state.done))  # an env that never sets `done` must not inherit the last one
         stepped = base.advance(state, action) if pixel else self.env.step(state, action)
         rng, reset_rng = jax.random.split(stepped.info[key_name])
-        fresh = base.initial(reset_rng) if pixel else self.env.reset(reset_rng)
+        fresh = base.initial_after(reset_rng, stepped) if pixel else self.env.reset(reset_rng)
         own_key = {_RESET_KEY: rng} if key_name == _RESET_KEY else {}  # an env's own "rng" is its fresh state's
         fresh = fresh.replace(info={**fresh.info, **own_key, **{k: stepped.info[k] for k in self.carry_info if k in stepped.info}})
         done = stepped.done.astype(bool)

@@ -38,6 +38,7 @@ from .courses import CourseSpec, TrackSet, course_specs, resolve_track
 from .robot import make_robot
 
 COURSE_STREAM = 0x636F  # fold_in tag of the reset key's course draw (several courses only: one course draws nothing)
+REWIND_STREAM = 0x7277  # fold_in tag of the reset key's rewind draw (env.rewind_boxes > 0 only)
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,13 @@ class LaneEnvConfig:
     # camera cannot tell when they come, so with few envs they dominate the advantages.
     milestone_reward: float = rules.MILESTONE_REWARD
     lap_reward: float = rules.LAP_REWARD
+    # Rewind on failure (the seed's own proposal, not its rules): when a training episode ends by
+    # departure, stuck or stall, the next one starts, with probability `rewind_prob`, from the pose
+    # the robot had on entering the box `rewind_boxes` before the one it failed in, so a hard spot
+    # (the crossing) is tried again at once instead of after most of a lap. 0: off (the seed's).
+    # Training only: evaluation starts every episode from the spawn catalogue.
+    rewind_boxes: int = 0
+    rewind_prob: float = 0.5
     camera: CameraSpec = field(default_factory=CameraSpec)
     randomization: DomainRandomization = field(default_factory=DomainRandomization)
 
@@ -127,25 +135,52 @@ class LaneKeepingEnv(PixelEnv):
         x = x + jitter[0] * self.cfg.spawn_jitter_mm
         y = y + jitter[1] * self.cfg.spawn_jitter_mm
         yaw = jnp.deg2rad(phi + jitter[2] * self.cfg.spawn_jitter_deg)
-        lane = lane.astype(jnp.int32)
+        return self._start(rng, dr_rng, noise_rng, course, lane.astype(jnp.int32), jnp.asarray(spawn_index, jnp.int32),
+                           x, y, yaw, box_id.astype(jnp.int32))
+
+    def initial_after(self, rng: jax.Array, finished: State) -> State:
+        """The next training episode after `finished` ended: a fresh draw, or with
+        `env.rewind_boxes` > 0 and a failure, a rewind to the entry of an earlier box."""
+        fresh = self.initial(rng)
+        k = self.cfg.rewind_boxes
+        if k <= 0:
+            return fresh
+        m = finished.metrics
+        failed = (m["departed"] + m["stuck"] + m["stalled"]) > 0
+        x, y, yaw, box = finished.info["box_entries"][k]
+        lucky = jax.random.uniform(jax.random.fold_in(rng, REWIND_STREAM)) < self.cfg.rewind_prob
+        _, dr_rng, noise_rng = jax.random.split(jax.random.fold_in(rng, REWIND_STREAM + 1), 3)
+        info = finished.info
+        rewound = self._start(fresh.info["rng"], dr_rng, noise_rng, info["course"], info["lane"], info["spawn"],
+                              x, y, yaw, box.astype(jnp.int32))
+        rewound.info["rewound"] = jnp.ones((), bool)
+        pick = failed & lucky & (box >= 0)
+        return jax.tree.map(lambda r, f: jnp.where(pick, r, f), rewound, fresh)
+
+    def _start(self, rng, dr_rng, noise_rng, course, lane, spawn_index, x, y, yaw, box_id) -> State:
+        """An episode's first state: robot at (x mm, y mm, yaw rad) in box `box_id` of `lane`."""
         params = episode_params(jnp, jax.random.uniform(dr_rng, (DomainRandomization.NUM_DRAWS,)), self.cfg.randomization, self.cfg.camera)
         num_boxes = self.geometry.num_boxes[self.stack.geometry_row(course, lane)]
         info = dict(
-            rules=rules.rule_state(jnp, box_id.astype(jnp.int32), x, y, num_boxes),
+            rules=rules.rule_state(jnp, box_id, x, y, num_boxes),
             course=course,
             lane=lane,
-            spawn=jnp.asarray(spawn_index, jnp.int32),
+            spawn=spawn_index,
             params=params,
             queue=jnp.zeros((self.queue_len, 2)),
             **{TRAIN_PROGRESS: jnp.asarray(1.0, jnp.float32)},  # strong types: a weak leaf would recompile the update
             noise_seed=jax.random.bits(noise_rng, (), jnp.uint32),
             frame=jnp.zeros((), jnp.uint32),
             episode_return=jnp.zeros(()),
-            failure_box=jnp.mod(box_id.astype(jnp.int32), num_boxes),
+            failure_box=jnp.mod(box_id, num_boxes),
             in_intersection=jnp.zeros((), bool),
             outside=jnp.zeros((), bool),
             rng=rng,
         )
+        if self.cfg.rewind_boxes > 0:
+            # (x, y, yaw, box) on entering the current box, the one before, ...; box -1: none yet
+            entries = jnp.full((self.cfg.rewind_boxes + 1, 4), -1.0).at[0].set(jnp.stack([x, y, yaw, jnp.mod(box_id, num_boxes)]))
+            info.update(box_entries=entries, rewound=jnp.zeros((), bool))
         metrics = dict(progress=(1.0 / num_boxes).astype(jnp.float32), lap_complete=jnp.zeros(()), stuck=jnp.zeros(()),
                        departed=jnp.zeros(()), stalled=jnp.zeros(()), episode_return=jnp.zeros(()), episode_length=jnp.zeros(()),
                        steer_limit_deg=jnp.asarray(self.cfg.steer_limit_end_deg, jnp.float32))
@@ -182,6 +217,11 @@ class LaneKeepingEnv(PixelEnv):
         info = {**info, "rules": rs, "queue": queue, "episode_return": episode_return, "frame": info["frame"] + 1,
                 "failure_box": r_info["failure_box"], "in_intersection": r_info["in_intersection"],
                 "outside": r_info["outside"]}
+        if self.cfg.rewind_boxes > 0:
+            entered = rs["n_visited"] > state.info["rules"]["n_visited"]
+            entry = jnp.stack([x, y, yaw, r_info["failure_box"].astype(jnp.float32)])
+            shifted = jnp.concatenate([entry[None], state.info["box_entries"][:-1]], axis=0)
+            info["box_entries"] = jnp.where(entered, shifted, state.info["box_entries"])
         return state.replace(pipeline_state=pipeline_state, reward=reward, done=done.astype(jnp.float32), metrics=metrics, info=info)
 
     def step_cap(self, course: jax.Array):

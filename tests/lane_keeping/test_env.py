@@ -92,3 +92,33 @@ def test_mjx_robot_tracks_the_kinematic_model():
     assert speed == pytest.approx(150.0, rel=0.1)
     rate = np.degrees(poses[19, 2] - poses[14, 2]) / 0.5
     assert rate == pytest.approx(30.0, rel=0.25)
+
+
+def test_rewind_restarts_a_failed_training_episode_at_the_entry_of_an_earlier_box():
+    """env.rewind_boxes=2: a robot that drives straight off the first bend starts again where it
+    entered the box two before the one it failed in, with the rules counting from that box; off by
+    default, and never after a lap or the step cap."""
+    from mjxlab.envs.wrappers import AutoReset
+
+    env = AutoReset(LaneKeepingEnv(LaneEnvConfig(backend="kinematic", rewind_boxes=2, rewind_prob=1.0)))
+    state = env.env.reset_at(jax.random.PRNGKey(0), jnp.asarray(0))  # outer lane, box 0, heading +x: the bend starts at box 3
+
+    def body(s, _):
+        n = env.step(s, jnp.zeros((1,)))
+        x, y, yaw = env.env.pose(n)
+        return n, (jnp.stack([x, y, yaw]), n.done, n.info["failure_box"], n.info["rules"]["spawn_idx"], n.metrics["departed"])
+
+    _, (poses, dones, boxes, spawn_idx, departed) = jax.jit(lambda s: jax.lax.scan(body, s, None, length=200))(state)
+    poses, dones, boxes, spawn_idx = map(np.asarray, (poses, dones, boxes, spawn_idx))
+    end = int(np.argmax(dones > 0))
+    assert dones[end] and float(departed[end]) == 1.0, "driving straight leaves the lane at the bend"
+    # the state returned at `end` is already the next episode's (AutoReset); the failure box is the last one entered
+    failed_in = int(boxes[end - 1])
+    target = failed_in - 2
+    entered_at = int(np.argmax(boxes == target))  # the step the robot entered `target`
+    assert int(spawn_idx[end]) == target
+    np.testing.assert_allclose(poses[end], poses[entered_at], atol=1e-3)
+    assert int(boxes[end]) == target
+
+    default = LaneKeepingEnv(LaneEnvConfig(backend="kinematic"))
+    assert "box_entries" not in default.reset(jax.random.PRNGKey(0)).info, "off by default: the seed's resets, bit for bit"
