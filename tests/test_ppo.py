@@ -48,6 +48,29 @@ def test_u_and_action_forms_agree():
     np.testing.assert_allclose(via_u, via_a, rtol=1e-3, atol=1e-3)
 
 
+@pytest.mark.parametrize("mu,std", [(0.0, 0.35), (0.5, 1.0), (-1.0, 3.0)])
+def test_squashed_entropy_is_the_executed_actions_entropy(mu, std):
+    """The sampled estimate averages to the entropy of a = tanh(u), u ~ N(mu, std): by the change of
+    variables -E[log p(a)] = integral N(u) (-log N(u) + log sech(u)^2) du, integrated numerically in float64."""
+    u = np.linspace(mu - 12 * std, mu + 12 * std, 400001)
+    density = norm.pdf(u, mu, std)
+    log_sech_sq = 2 * math.log(2) - 2 * np.abs(u) - 2 * np.log1p(np.exp(-2 * np.abs(u)))
+    numeric = np.trapezoid(density * (-norm.logpdf(u, mu, std) + log_sech_sq), u)
+    keys = jax.random.split(jax.random.PRNGKey(0), 200_000)
+    sampled = jax.vmap(lambda k: ppo.squashed_entropy(jnp.full((1,), mu), jnp.full((1,), math.log(std)), k))(keys)
+    assert float(sampled.mean()) == pytest.approx(numeric, abs=0.02)
+
+
+def test_squashed_entropy_bonus_stops_rewarding_a_wider_spread_once_tanh_saturates():
+    """d/d log_std of the base Normal's entropy is 1 at every std (a bonus on it grows a learned std
+    without bound); the executed action's entropy peaks and then falls."""
+    keys = jax.random.split(jax.random.PRNGKey(1), 50_000)
+    mean_entropy = lambda log_std: jax.vmap(lambda k: ppo.squashed_entropy(jnp.zeros(1), jnp.full((1,), log_std), k))(keys).mean()  # noqa: E731
+    slope = lambda std: float(jax.grad(mean_entropy)(jnp.log(std)))  # noqa: E731
+    assert float(jax.grad(lambda s: ppo.normal_entropy(jnp.full((1,), s)))(0.0)) == pytest.approx(1.0)
+    assert slope(0.3) > 0.5 and slope(3.0) < -0.1
+
+
 def test_exploration_schedule_follows_the_seed():
     cfg = ppo.PPOConfig()
     assert float(ppo.exploration_std(cfg, jnp.asarray(0.0))) == pytest.approx(0.35)

@@ -29,7 +29,8 @@ REPO = Path(__file__).resolve().parents[2]
 NOT_MATCHED = [
     "advantages: brax recomputes GAE in every minibatch with the current value net and uses its TD(lambda)-return "
     "form; mjxlab computes standard GAE once per update",
-    "entropy bonus: brax estimates the tanh-Normal's entropy by sampling; mjxlab uses the base Normal's entropy",
+    "initial policy: brax's scale is softplus of a randomly initialised layer (about 0.69 on average) and its mean "
+    "random; mjxlab starts every state at scale 0.694 and mean ~0",
     "brax evaluates with its Evaluator (num_eval_envs episodes); mjxlab with eval.periodic_episodes episodes: "
     "both the deterministic policy's return until the episode ends",
 ]

@@ -74,6 +74,17 @@ def normal_entropy(log_std: jax.Array) -> jax.Array:
     return jnp.sum(0.5 + 0.5 * math.log(2 * math.pi) + log_std, axis=-1)
 
 
+def squashed_entropy(mu: jax.Array, log_std: jax.Array, rng: jax.Array) -> jax.Array:
+    """One-sample estimate of the executed action's entropy, H(tanh u) = H(u) + E[log(1 - tanh(u)^2)]
+    (brax's), with a reparameterised u: [..., A] -> [...]. Unlike the base Normal's, it falls once
+    the spread saturates tanh, so an entropy bonus cannot drive a learned std without bound."""
+    u = mu + jnp.exp(log_std) * jax.random.normal(rng, mu.shape)
+    return normal_entropy(log_std) + jnp.sum(log1m_tanh_sq(u), axis=-1)
+
+
+ENTROPY_ESTIMATES = ("normal", "squashed")
+
+
 # ----------------------------------------------------------------------------- config + schedules
 
 
@@ -98,6 +109,9 @@ class PPOConfig:
     value_clip: float = 0.25  # <= 0: no value clipping (brax's default)
     kl_target: float = 0.05  # stop the epoch loop once an epoch's mean approx-KL exceeds it; <= 0: never
     entropy_coef: float = 0.01
+    # "normal": the base Normal's entropy (the seed's; with the std schedule it is a constant);
+    # "squashed": the executed action's, sampled (brax's; `squashed_entropy`), for a learned std
+    entropy_estimate: str = "normal"
     learning_rate: float = 3e-4
     anneal_learning_rate: bool = False  # linear decay to 0 over training (the seed keeps it constant)
     max_grad_norm: float = 0.5  # <= 0: no gradient clipping (brax's default)
@@ -283,6 +297,8 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
         raise ConfigError(
             f"ppo.num_envs * ppo.unroll_length = {batch_size} is not divisible by ppo.num_minibatches = {cfg.num_minibatches}"
         )
+    if cfg.entropy_estimate not in ENTROPY_ESTIMATES:
+        raise ConfigError(f"ppo.entropy_estimate = {cfg.entropy_estimate!r}; valid: {', '.join(ENTROPY_ESTIMATES)}")
     if cfg.minibatch_split not in MINIBATCH_SPLITS:
         raise ConfigError(f"ppo.minibatch_split = {cfg.minibatch_split!r}; valid: {', '.join(MINIBATCH_SPLITS)}")
     if cfg.minibatch_split == "per_env" and cfg.unroll_length % cfg.num_minibatches:
@@ -359,7 +375,7 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
         return state.replace(env_state=env_state, rng=rng), traj, last_value
 
     # --- loss on one minibatch
-    def loss_fn(params, obs_stats, batch):
+    def loss_fn(params, obs_stats, batch, rng):
         obs, u, old_log_prob, old_value, adv, ret = batch
         mu, log_std, value = head.distribution(params, obs_stats, obs)
         log_prob = squashed_log_prob(u, mu, log_std)
@@ -370,7 +386,7 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
             value_loss = 0.5 * jnp.mean(jnp.maximum(jnp.square(value - ret), jnp.square(value_clipped - ret)))
         else:
             value_loss = 0.5 * jnp.mean(jnp.square(value - ret))
-        entropy = jnp.mean(normal_entropy(log_std))
+        entropy = jnp.mean(normal_entropy(log_std) if cfg.entropy_estimate == "normal" else squashed_entropy(mu, log_std, rng))
         loss = policy_loss + value_loss - cfg.entropy_coef * entropy
         stats = dict(
             policy_loss=policy_loss,
@@ -385,13 +401,14 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
     def epoch(params, opt_state, obs_stats, data, rng):
         shuffled = split_minibatches(data, rng, cfg.minibatch_split, cfg.num_minibatches)
 
-        def minibatch_step(carry, batch):
+        def minibatch_step(carry, batch_and_rng):
             params, opt_state = carry
-            grads, stats = jax.grad(loss_fn, has_aux=True)(params, obs_stats, batch)
+            grads, stats = jax.grad(loss_fn, has_aux=True)(params, obs_stats, *batch_and_rng)
             updates, opt_state = optimizer.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), opt_state), stats
 
-        (params, opt_state), stats = jax.lax.scan(minibatch_step, (params, opt_state), shuffled, unroll=cfg.unroll_update)
+        rngs = jax.random.split(jax.random.fold_in(rng, 1), cfg.num_minibatches)  # the entropy samples (the shuffle keeps `rng`)
+        (params, opt_state), stats = jax.lax.scan(minibatch_step, (params, opt_state), (shuffled, rngs), unroll=cfg.unroll_update)
         return params, opt_state, jax.tree.map(jnp.mean, stats)
 
     # --- update: rollout, advantages, epochs with approx-KL early stop

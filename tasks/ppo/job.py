@@ -36,8 +36,10 @@ from mjxlab.run.rundir import RunDir
 BRAX_NETWORK = NetworkConfig(kind="mlp", hidden=(32, 32, 32, 32), activation="swish", shared_trunk=False,
                              value_hidden=(256, 256, 256, 256, 256), log_std="state")
 # brax's PPO defaults where they differ from the seed's: no std schedule, no KL stop, no value or
-# gradient clipping, clip 0.3
+# gradient clipping, clip 0.3, the entropy of the executed (squashed) action, and a learned scale that
+# starts where brax's does (softplus(0) + 0.001)
 BRAX_PPO = ppo_lib.PPOConfig(anneal_std=False, kl_target=0.0, value_clip=0.0, max_grad_norm=0.0, clip_eps=0.3,
+                             entropy_estimate="squashed", std_init=0.694,
                              num_envs=256, unroll_length=30, num_minibatches=8, num_epochs=4, total_env_steps=1_000_000,
                              gamma=0.995, learning_rate=1e-3, entropy_coef=0.01, normalize_observations=True, reward_scale=10.0,
                              updates_per_chunk=4)
