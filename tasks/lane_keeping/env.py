@@ -184,6 +184,8 @@ class LaneKeepingEnv(PixelEnv):
         metrics = dict(progress=(1.0 / num_boxes).astype(jnp.float32), lap_complete=jnp.zeros(()), stuck=jnp.zeros(()),
                        departed=jnp.zeros(()), stalled=jnp.zeros(()), episode_return=jnp.zeros(()), episode_length=jnp.zeros(()),
                        steer_limit_deg=jnp.asarray(self.cfg.steer_limit_end_deg, jnp.float32))
+        if self.cfg.rewind_boxes > 0:
+            metrics["rewound"] = jnp.zeros(())
         pipeline_state = self.robot.init(x, y, yaw, params["friction"])
         obs = jnp.zeros(self.observation_size)
         return State(pipeline_state=pipeline_state, obs=obs, reward=jnp.zeros(()), done=jnp.zeros(()), metrics=metrics, info=info)
@@ -218,6 +220,7 @@ class LaneKeepingEnv(PixelEnv):
                 "failure_box": r_info["failure_box"], "in_intersection": r_info["in_intersection"],
                 "outside": r_info["outside"]}
         if self.cfg.rewind_boxes > 0:
+            metrics["rewound"] = info["rewound"].astype(jnp.float32)  # train/rewound: the share of episodes that were rewinds
             entered = rs["n_visited"] > state.info["rules"]["n_visited"]
             entry = jnp.stack([x, y, yaw, r_info["failure_box"].astype(jnp.float32)])
             shifted = jnp.concatenate([entry[None], state.info["box_entries"][:-1]], axis=0)

@@ -106,9 +106,10 @@ def test_rewind_restarts_a_failed_training_episode_at_the_entry_of_an_earlier_bo
     def body(s, _):
         n = env.step(s, jnp.zeros((1,)))
         x, y, yaw = env.env.pose(n)
-        return n, (jnp.stack([x, y, yaw]), n.done, n.info["failure_box"], n.info["rules"]["spawn_idx"], n.metrics["departed"])
+        return n, (jnp.stack([x, y, yaw]), n.done, n.info["failure_box"], n.info["rules"]["spawn_idx"], n.metrics["departed"],
+                   n.info["rewound"])
 
-    _, (poses, dones, boxes, spawn_idx, departed) = jax.jit(lambda s: jax.lax.scan(body, s, None, length=200))(state)
+    _, (poses, dones, boxes, spawn_idx, departed, rewound) = jax.jit(lambda s: jax.lax.scan(body, s, None, length=200))(state)
     poses, dones, boxes, spawn_idx = map(np.asarray, (poses, dones, boxes, spawn_idx))
     end = int(np.argmax(dones > 0))
     assert dones[end] and float(departed[end]) == 1.0, "driving straight leaves the lane at the bend"
@@ -119,6 +120,7 @@ def test_rewind_restarts_a_failed_training_episode_at_the_entry_of_an_earlier_bo
     assert int(spawn_idx[end]) == target
     np.testing.assert_allclose(poses[end], poses[entered_at], atol=1e-3)
     assert int(boxes[end]) == target
+    assert bool(rewound[end]) and not bool(rewound[end - 1]), "the new episode is marked a rewind (train/rewound)"
 
     default = LaneKeepingEnv(LaneEnvConfig(backend="kinematic"))
     assert "box_entries" not in default.reset(jax.random.PRNGKey(0)).info, "off by default: the seed's resets, bit for bit"
