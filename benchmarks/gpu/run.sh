@@ -3,7 +3,7 @@
 #   bash benchmarks/gpu/run.sh lane-throughput | lane-competence | tabletop | act | field-graph
 # Run on the device machine with .whl carried (bash benchmarks/gpu/wheels.sh fills it here).
 # Every measurement has its own time limit and writes its JSON into $OUT as soon as it is done, so
-# a call that is cut keeps what it measured. MJXLAB_COMMIT names the commit (the copy has no .git).
+# a call that is cut keeps what it measured; the lane-throughput limits (170 + 80 + 2 x 120 s) fit one 600 s call. MJXLAB_COMMIT names the commit (the copy has no .git).
 set -u
 stage=${1:?usage: run.sh lane-throughput|lane-competence|tabletop|act|field-graph}  # in the issue's priority order
 OUT=${OUT:-/tmp/gpu_out}; mkdir -p "$OUT"
@@ -16,12 +16,12 @@ python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco._
 log() { grep -v -i "warp" | tee -a $OUT/log-$stage.txt; }
 case $stage in
 lane-throughput)
-  timeout ${ENV_S:-220} mjxlab bench lane_env --envs ${ENVS:-1024,4096,16384,32768} --out $OUT/lane_env.json 2>&1 | log
-  timeout ${PPO_S:-100} mjxlab bench lane_ppo configs/lane_keeping.yaml --chunks 2 --out $OUT/lane_ppo.json 2>&1 | log
-  timeout ${BRAX_S:-240} mjxlab bench lane_brax configs/lane_keeping.yaml ppo.total_env_steps=${BRAX_STEPS:-4000000} \
+  timeout ${ENV_S:-170} mjxlab bench lane_env --envs ${ENVS:-1024,4096,16384,32768} --out $OUT/lane_env.json 2>&1 | log
+  timeout ${PPO_S:-80} mjxlab bench lane_ppo configs/lane_keeping.yaml --chunks 2 --out $OUT/lane_ppo.json 2>&1 | log
+  timeout ${BRAX_S:-120} mjxlab bench lane_brax configs/lane_keeping.yaml ppo.total_env_steps=${BRAX_STEPS:-4000000} \
     loop.progress_bar=false eval.seeds=1 export.on_finish=false --out $OUT/lane_brax.json 2>&1 | log
   # the same comparison with separate policy/value trunks (brax's layout, the same network compute)
-  timeout ${BRAX_S:-240} mjxlab bench lane_brax configs/lane_keeping.yaml ppo.total_env_steps=${BRAX_STEPS:-4000000} \
+  timeout ${BRAX_S:-120} mjxlab bench lane_brax configs/lane_keeping.yaml ppo.total_env_steps=${BRAX_STEPS:-4000000} \
     network.shared_trunk=false loop.progress_bar=false eval.seeds=1 export.on_finish=false --out $OUT/lane_brax_separate.json 2>&1 | log
   ;;
 lane-competence)
