@@ -145,20 +145,19 @@ class LaneKeepingEnv(PixelEnv):
         k = self.cfg.rewind_boxes
         if k <= 0:
             return fresh
-        m = finished.metrics
+        m, info = finished.metrics, finished.info
         failed = (m["departed"] + m["stuck"] + m["stalled"]) > 0
-        x, y, yaw, box = finished.info["box_entries"][k]
+        x, y, yaw, box = info["box_entries"][k]
         lucky = jax.random.uniform(jax.random.fold_in(rng, REWIND_STREAM)) < self.cfg.rewind_prob
         _, dr_rng, noise_rng = jax.random.split(jax.random.fold_in(rng, REWIND_STREAM + 1), 3)
-        info = finished.info
         rewound = self._start(fresh.info["rng"], dr_rng, noise_rng, info["course"], info["lane"], info["spawn"],
-                              x, y, yaw, box.astype(jnp.int32))
-        rewound.info["rewound"] = jnp.ones((), bool)
+                              x, y, yaw, box.astype(jnp.int32), rewound=True)
         pick = failed & lucky & (box >= 0)
         return jax.tree.map(lambda r, f: jnp.where(pick, r, f), rewound, fresh)
 
-    def _start(self, rng, dr_rng, noise_rng, course, lane, spawn_index, x, y, yaw, box_id) -> State:
-        """An episode's first state: robot at (x mm, y mm, yaw rad) in box `box_id` of `lane`."""
+    def _start(self, rng, dr_rng, noise_rng, course, lane, spawn_index, x, y, yaw, box_id, rewound: bool = False) -> State:
+        """An episode's first state: robot at (x mm, y mm, yaw rad) in box `box_id` of `lane`;
+        `rewound` marks a rewind (`initial_after`)."""
         params = episode_params(jnp, jax.random.uniform(dr_rng, (DomainRandomization.NUM_DRAWS,)), self.cfg.randomization, self.cfg.camera)
         num_boxes = self.geometry.num_boxes[self.stack.geometry_row(course, lane)]
         info = dict(
@@ -177,14 +176,13 @@ class LaneKeepingEnv(PixelEnv):
             outside=jnp.zeros((), bool),
             rng=rng,
         )
-        if self.cfg.rewind_boxes > 0:
-            # (x, y, yaw, box) on entering the current box, the one before, ...; box -1: none yet
-            entries = jnp.full((self.cfg.rewind_boxes + 1, 4), -1.0).at[0].set(jnp.stack([x, y, yaw, jnp.mod(box_id, num_boxes)]))
-            info.update(box_entries=entries, rewound=jnp.zeros((), bool))
         metrics = dict(progress=(1.0 / num_boxes).astype(jnp.float32), lap_complete=jnp.zeros(()), stuck=jnp.zeros(()),
                        departed=jnp.zeros(()), stalled=jnp.zeros(()), episode_return=jnp.zeros(()), episode_length=jnp.zeros(()),
                        steer_limit_deg=jnp.asarray(self.cfg.steer_limit_end_deg, jnp.float32))
         if self.cfg.rewind_boxes > 0:
+            # (x, y, yaw, box) on entering the current box, the one before, ...; box -1: none yet
+            entries = jnp.full((self.cfg.rewind_boxes + 1, 4), -1.0).at[0].set(jnp.stack([x, y, yaw, jnp.mod(box_id, num_boxes)]))
+            info.update(box_entries=entries, rewound=jnp.asarray(rewound))
             metrics["rewound"] = jnp.zeros(())
         pipeline_state = self.robot.init(x, y, yaw, params["friction"])
         obs = jnp.zeros(self.observation_size)

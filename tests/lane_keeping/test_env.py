@@ -1,7 +1,5 @@
 """The JAX env: physics invariants of both backends, and parity with the numpy LaneSim."""
 
-import math
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -96,8 +94,8 @@ def test_mjx_robot_tracks_the_kinematic_model():
 
 def test_rewind_restarts_a_failed_training_episode_at_the_entry_of_an_earlier_box():
     """env.rewind_boxes=2: a robot that drives straight off the first bend starts again where it
-    entered the box two before the one it failed in, with the rules counting from that box; off by
-    default, and never after a lap or the step cap."""
+    entered the box two before the one it failed in, with the rules counting from that box, and the
+    new episode is marked a rewind; off by default."""
     from mjxlab.envs.wrappers import AutoReset
 
     env = AutoReset(LaneKeepingEnv(LaneEnvConfig(backend="kinematic", rewind_boxes=2, rewind_prob=1.0)))
