@@ -28,6 +28,7 @@ import jax.numpy as jnp
 from brax.envs.base import State
 
 from mjxlab.envs import TRAIN_PROGRESS, PixelEnv
+from mjxlab.errors import ConfigError
 from mjxlab.rl.ppo import linear_schedule
 from mjxlab_deploy.lanesim import rules
 from mjxlab_deploy.lanesim.camera import CameraSpec
@@ -38,6 +39,7 @@ from .courses import CourseSpec, TrackSet, course_specs, resolve_track
 from .robot import make_robot
 
 COURSE_STREAM = 0x636F  # fold_in tag of the reset key's course draw (several courses only: one course draws nothing)
+TRUNCATION_KINDS = ("step_cap", "lap")
 REWIND_STREAM = 0x7277  # fold_in tag of the reset key's rewind draw (env.rewind_boxes > 0 only)
 
 
@@ -74,6 +76,11 @@ class LaneEnvConfig:
     # Training only: evaluation starts every episode from the spawn catalogue.
     rewind_boxes: int = 0
     rewind_prob: float = 0.5
+    # Which episode ends are time limits for the value estimate (`info["truncation"]`: PPO bootstraps
+    # through them instead of treating them as terminal states): "step_cap" and/or "lap". The seed
+    # treats every end as terminal, so the value must foresee a lap's end, which the camera cannot
+    # see (it depends on where the episode was spawned). () = the seed's. Training only.
+    truncate_at: tuple[str, ...] = ()
     camera: CameraSpec = field(default_factory=CameraSpec)
     randomization: DomainRandomization = field(default_factory=DomainRandomization)
 
@@ -86,6 +93,10 @@ class LaneKeepingEnv(PixelEnv):
 
     def __init__(self, cfg: LaneEnvConfig, max_steps: int | tuple[int, ...] | None = None,
                  courses: tuple[CourseSpec, ...] | None = None):
+        unknown = set(cfg.truncate_at) - set(TRUNCATION_KINDS)
+        if unknown:
+            raise ConfigError(f"env.truncate_at = {list(cfg.truncate_at)}: unknown {sorted(unknown)}; "
+                              f"valid: {', '.join(TRUNCATION_KINDS)} (empty: every end is terminal, the seed's)")
         self.cfg = cfg
         self.course_specs = courses or course_specs(cfg.track, cfg.tracks)
         self.courses = [LaneWorld.from_track(spec.load(), cfg.camera, cfg.texel_mm) for spec in self.course_specs]
@@ -184,6 +195,8 @@ class LaneKeepingEnv(PixelEnv):
             entries = jnp.full((self.cfg.rewind_boxes + 1, 4), -1.0).at[0].set(jnp.stack([x, y, yaw, jnp.mod(box_id, num_boxes)]))
             info.update(box_entries=entries, rewound=jnp.asarray(rewound))
             metrics["rewound"] = jnp.zeros(())
+        if self.cfg.truncate_at:
+            info["truncation"] = jnp.zeros(())
         pipeline_state = self.robot.init(x, y, yaw, params["friction"])
         obs = jnp.zeros(self.observation_size)
         return State(pipeline_state=pipeline_state, obs=obs, reward=jnp.zeros(()), done=jnp.zeros(()), metrics=metrics, info=info)
@@ -223,6 +236,9 @@ class LaneKeepingEnv(PixelEnv):
             entry = jnp.stack([x, y, yaw, r_info["failure_box"].astype(jnp.float32)])
             shifted = jnp.concatenate([entry[None], state.info["box_entries"][:-1]], axis=0)
             info["box_entries"] = jnp.where(entered, shifted, state.info["box_entries"])
+        if self.cfg.truncate_at:
+            cut = {"step_cap": r_info["truncated"], "lap": r_info["lap_complete"]}
+            info["truncation"] = jnp.any(jnp.stack([cut[k] for k in self.cfg.truncate_at])).astype(jnp.float32)
         return state.replace(pipeline_state=pipeline_state, reward=reward, done=done.astype(jnp.float32), metrics=metrics, info=info)
 
     def step_cap(self, course: jax.Array):

@@ -122,3 +122,38 @@ def test_rewind_restarts_a_failed_training_episode_at_the_entry_of_an_earlier_bo
 
     default = LaneKeepingEnv(LaneEnvConfig(backend="kinematic"))
     assert "box_entries" not in default.reset(jax.random.PRNGKey(0)).info, "off by default: the seed's resets, bit for bit"
+
+
+def test_truncate_at_flags_laps_and_the_step_cap_as_time_limits_and_nothing_else():
+    """env.truncate_at: the ends it names set info["truncation"] (PPO bootstraps through them), a
+    departure stays terminal; the default sets no such key (the seed's: every end is terminal)."""
+    from mjxlab.errors import ConfigError
+
+    def first_end(env, primed_for_lap=False, steps=200):
+        state = env.reset_at(jax.random.PRNGKey(0), jnp.asarray(0))  # outer lane, box 0, heading +x
+        if primed_for_lap:  # every box but the next one already visited: entering box 1 completes the lap
+            rules = {**state.info["rules"], "n_visited": env.geometry.num_boxes[0] - 1}
+            state = state.replace(info={**state.info, "rules": rules})
+
+        def body(s, _):
+            n = env.step(s, jnp.zeros((1,)))
+            return n, (n.done, n.info["truncation"], n.metrics["lap_complete"], n.metrics["departed"])
+
+        _, out = jax.jit(lambda s: jax.lax.scan(body, s, None, length=steps))(state)
+        done, truncation, lap, departed = map(np.asarray, out)
+        end = int(np.argmax(done > 0))
+        assert done[end], "the episode ends within the scan"
+        return end, float(truncation[end]), float(lap[end]), float(departed[end]), float(truncation[:end].max(initial=0))
+
+    both = LaneKeepingEnv(LaneEnvConfig(backend="kinematic", truncate_at=("step_cap", "lap")))
+    end, truncation, _, departed, before = first_end(both)
+    assert departed == 1.0 and truncation == 0.0 and before == 0.0, "driving straight off the bend is a departure: terminal"
+    end, truncation, lap, _, before = first_end(both, primed_for_lap=True)
+    assert lap == 1.0 and truncation == 1.0 and before == 0.0 and end < 30
+
+    cap_only = LaneKeepingEnv(LaneEnvConfig(backend="kinematic", truncate_at=("step_cap",)), max_steps=10)
+    assert first_end(cap_only)[:2] == (9, 1.0), "the 10th step hits the cap: a time limit"
+
+    assert "truncation" not in LaneKeepingEnv(LaneEnvConfig(backend="kinematic")).reset(jax.random.PRNGKey(0)).info
+    with pytest.raises(ConfigError, match=r"env.truncate_at .*unknown \['laps'\]; valid: step_cap, lap"):
+        LaneKeepingEnv(LaneEnvConfig(backend="kinematic", truncate_at=("laps",)))
