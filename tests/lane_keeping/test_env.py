@@ -124,7 +124,7 @@ def test_rewind_restarts_a_failed_training_episode_at_the_entry_of_an_earlier_bo
     assert "box_entries" not in default.reset(jax.random.PRNGKey(0)).info, "off by default: the seed's resets, bit for bit"
 
 
-def test_truncate_at_flags_laps_and_the_step_cap_as_time_limits_and_nothing_else():
+def test_truncate_at_flags_laps_and_the_step_cap_as_time_limits_and_nothing_else(kinematic_env):
     """env.truncate_at: the ends it names set info["truncation"] (PPO bootstraps through them), a
     departure stays terminal; the default sets no such key (the seed's: every end is terminal)."""
     from mjxlab.errors import ConfigError
@@ -154,6 +154,6 @@ def test_truncate_at_flags_laps_and_the_step_cap_as_time_limits_and_nothing_else
     cap_only = LaneKeepingEnv(LaneEnvConfig(backend="kinematic", truncate_at=("step_cap",)), max_steps=10)
     assert first_end(cap_only)[:2] == (9, 1.0), "the 10th step hits the cap: a time limit"
 
-    assert "truncation" not in LaneKeepingEnv(LaneEnvConfig(backend="kinematic")).reset(jax.random.PRNGKey(0)).info
+    assert "truncation" not in kinematic_env.reset(jax.random.PRNGKey(0)).info
     with pytest.raises(ConfigError, match=r"env.truncate_at .*unknown \['laps'\]; valid: step_cap, lap"):
         LaneKeepingEnv(LaneEnvConfig(backend="kinematic", truncate_at=("laps",)))
