@@ -1,0 +1,42 @@
+# The field-graph pipeline at the quick sizes with phases long enough to learn on 2 cores: a first
+# CPU preset, 14.5 minutes on a 2-core EPYC (2026-12-21, benchmarks/results/field_graph_cpu_first.json).
+# Held-out scenes hold 2-3 objects with stack_prob 0.7, so "all on the table" is not near 100 %.
+# Measured there: phase 1 pose error 28.9 -> 6.2 cm (goal < 3 cm: not reached; flat from step 2000
+# on at a constant learning rate), contact F1 0 -> 0.71; phase 2 retrieval 0.86 (chance 1/64),
+# hard negatives 0.97 (chance 0.5); phase 3a text retrieval 0.31 (chance 1/64); phase 3b reach
+# success 0.03 (untrained 0.0), reach distance 34 -> 15 cm. configs/field_graph_quick.yaml is the
+# 2-minute smoke version of the same sizes; configs/field_graph.yaml the seed's sizes for a GPU.
+task: field_graph
+schedule: staged
+scenes: {min_objects: 2, max_objects: 3, image_size: 64, labels: generator, stack_prob: 0.7}
+encoder:
+  image_size: 64
+  n_slots: 4
+  slot_dim: 32
+  latent_dim: 16
+  attention_dim: 16
+  backbone_features: [8, 16, 16, 32]
+  edge_hidden: 16
+  edge_dim: 8
+encoder_loss: {sdf_points: 32}
+field: {width: 32, depth: 2, pos_frequencies: 3, dir_frequencies: 1, time_frequencies: 0, num_classes: 2}
+vectorizer: {hidden: 32, output_dim: 32, attention_dim: 16}
+cross:
+  embed_dim: 32
+  text_dim: 32
+  text_heads: 2
+  text_layers: 1
+  text_ff: 64
+  image_features: [8, 16, 16]
+  fuse_heads: 2
+  action_hidden: [32, 16]
+reach: {horizon: 10, max_step: 0.06}
+train:
+  batch_size: 16
+  phase1: {steps: 3000, lr: 1.0e-3, log_every: 100, eval_every: 1000, checkpoint_every: 500}
+  phase2: {steps: 1500, lr: 3.0e-3, log_every: 100, eval_every: 500, checkpoint_every: 500}
+  phase3a: {steps: 1000, lr: 3.0e-3, log_every: 100, eval_every: 500, checkpoint_every: 500}
+  phase3b: {steps: 1000, lr: 3.0e-3, log_every: 100, eval_every: 500, checkpoint_every: 500}
+end_to_end: {warmup_lr: 3.0e-4, lr: 3.0e-3, refine_lr: 1.0e-3, log_every: 20, checkpoint_every: 50}
+# query accuracy (mjxlab eval): 4 scenes, no what-if (it compiles the MJX settle); full: 64 with it
+eval: {scenes: 64, query_scenes: 16, query_what_if: false}
