@@ -120,9 +120,21 @@ def _show_config(args: argparse.Namespace) -> int:
         raise config_lib.ConfigError("--show needs a config file, e.g. `mjxlab train configs/lane_keeping_quick.yaml --show`")
     cfg = _load_train_config(path, overrides, args.seeds)
     print(f"# {path}" + (f" with {' '.join(overrides)}" if overrides else "") + ", resolved: every key below can be "
-          "overridden as key=value (e.g. ppo.num_envs=128)")
+          f"overridden as key=value (e.g. {_example_override(config_lib.to_dict(cfg))})")
     print(config_lib.to_yaml(cfg), end="")
     return 0
+
+
+def _example_override(tree: dict, prefix: str = "") -> str | None:
+    """The first nested numeric key of a config with its value, e.g. `ppo.num_envs=64`."""
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            found = _example_override(value, f"{prefix}{key}.")
+            if found:
+                return found
+        elif prefix and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return f"{prefix}{key}={value}"
+    return None
 
 
 def _minutes(seconds: float) -> str:

@@ -2,7 +2,6 @@
 bad configs rejected before anything compiles, and a vmapped two-seed sweep."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -115,7 +114,7 @@ def test_piped_output_shows_progress_stages_and_a_short_summary(training):
     lines = [line for line in out.splitlines() if line.startswith("train: update ")]
     assert len(lines) == 3 and all("env_steps/s" in line or "first chunk compiled" in line for line in lines[1:])
     assert lines[-1].startswith("train: update 6, 768/768 env_steps (100%)") and "eval: progress_median" in lines[-1]
-    assert f"evaluating checkpoint last (env_steps 768) on track carolo_default" in out
+    assert "evaluating checkpoint last (env_steps 768) on track carolo_default" in out
     assert f"written: {run / 'eval' / 'last-carolo_default'}/" in out
     report = out[out.index("done in "):]
     assert "last checkpoint (env_steps 768): progress median" in report and "files:" in report
@@ -156,8 +155,14 @@ def test_configs_are_listed_and_shown_resolved(tmp_path, capsys, monkeypatch):
     assert "lane_keeping_quick.yaml" in listing and "ppo_point_mass.yaml" in listing and "--show" in listing
     quick = Path(__file__).resolve().parents[1] / "configs" / "lane_keeping_quick.yaml"
     assert cli.main(["train", str(quick), "ppo.num_envs=32", "--show"]) == 0
-    shown = __import__("yaml").safe_load(capsys.readouterr().out)
+    out = capsys.readouterr().out
+    shown = __import__("yaml").safe_load(out)
     assert shown["ppo"]["num_envs"] == 32 and shown["ppo"]["gamma"] == 0.995  # overrides and defaults
+    key, value = out.splitlines()[0].split("(e.g. ")[1].rstrip(")").split("=")  # the example names a key of this config
+    node = shown
+    for part in key.split("."):
+        node = node[part]
+    assert str(node) == value
     assert shown["loop"]["best_metric"] == "eval/progress_median"
     assert not (tmp_path / "runs").exists()
 

@@ -14,7 +14,6 @@ and a plot beside it.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
