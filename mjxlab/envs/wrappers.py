@@ -23,8 +23,9 @@ class AutoReset(Wrapper):
     """On `done`, replace the state by a freshly drawn initial one (for one, unbatched env; a
     `PixelEnv` chooses it with `initial_after`, seeing the finished episode).
 
-    The returned state keeps the finished episode's `reward`, `done` and `metrics`, so a learner
-    sees how the episode ended; everything else (physics, bookkeeping, obs) is the new episode's.
+    The returned state keeps the finished episode's `reward`, `done`, `metrics` and
+    `info["truncation"]` (a time limit, brax's flag), so a learner sees how the episode ended;
+    everything else (physics, bookkeeping, obs) is the new episode's.
     The reset key is the env's own `state.info["rng"]` when it keeps one, else a key of the
     wrapper's. Keys named in `carry_info` (the trainer's `TRAIN_PROGRESS`) survive the reset.
     """
@@ -53,6 +54,8 @@ class AutoReset(Wrapper):
         pick = lambda new, old: jnp.where(done, new, old)  # noqa: E731
         pipeline_state = jax.tree.map(pick, fresh.pipeline_state, stepped.pipeline_state)
         info = jax.tree.map(pick, fresh.info, {**stepped.info, key_name: rng})
+        if "truncation" in stepped.info:  # how the finished episode ended, not the fresh one's 0
+            info["truncation"] = stepped.info["truncation"]
         state = stepped.replace(pipeline_state=pipeline_state, info=info)
         obs = base.observe(state) if pixel else jax.tree.map(pick, fresh.obs, stepped.obs)
         return state.replace(obs=obs)

@@ -102,3 +102,19 @@ def test_a_playground_env_trains_with_its_published_wrappers(tmp_path):
     final = summary["final_eval"]
     assert final["env"] == "playground:CartpoleBalance" and final["episode_length_mean"] == 20.0
     assert 0.0 < final["eval/episode_reward"] <= 20.0  # dm_control rewards are in [0, 1] per step
+
+
+def test_a_time_limit_reaches_ppo_as_truncation_through_the_auto_reset():
+    """An import-path env cut by env.episode_length: the step that ends the episode carries
+    done = truncation = 1 (PPO bootstraps through it) and the next step starts a new episode."""
+    import jax
+    import jax.numpy as jnp
+
+    cfg = build(sources.EnvSourceConfig, {"make": "own_env:make", "episode_length": 3})
+    env = sources.wrap_for_training(sources.make_base_env(cfg), cfg)
+    state = env.reset(jax.random.split(jax.random.PRNGKey(0), 2))
+    flags = []
+    for _ in range(4):
+        state = env.step(state, jnp.zeros((2, 3)))
+        flags.append((np.asarray(state.done).tolist(), np.asarray(state.info["truncation"]).tolist()))
+    assert flags == [([0, 0], [0, 0]), ([0, 0], [0, 0]), ([1, 1], [1, 1]), ([0, 0], [0, 0])]
