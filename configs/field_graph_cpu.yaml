@@ -38,5 +38,5 @@ train:
   phase3a: {steps: 1000, lr: 3.0e-3, log_every: 100, eval_every: 500, checkpoint_every: 500}
   phase3b: {steps: 1000, lr: 3.0e-3, log_every: 100, eval_every: 500, checkpoint_every: 500}
 end_to_end: {warmup_lr: 3.0e-4, lr: 3.0e-3, refine_lr: 1.0e-3, log_every: 20, checkpoint_every: 50}
-# query accuracy (mjxlab eval): 4 scenes, no what-if (it compiles the MJX settle); full: 64 with it
+# query accuracy (mjxlab eval): 16 scenes, no what-if (it compiles the MJX settle); full: 64 with it
 eval: {scenes: 64, query_scenes: 16, query_what_if: false}

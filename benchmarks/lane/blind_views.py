@@ -5,9 +5,9 @@
 Along each lane's centre line of the run's track (poses on the line, heading along it), render the
 run's camera frame (no randomisation), and compare the deterministic steering of each checkpoint
 with the yaw rate the centre line asks for at the robot's speed. A view is *blind* when no pixel
-of its lower half is brighter than the road (no marking, no road edge) (the unmarked crossing; parts of tight
-corners where the lines leave the 120-degree view): a memoryless policy must give one answer to
-all such views, whatever the road does next. Writes benchmarks/results/lane_blind_views_<name>.json
+of its lower half is brighter than the road, so it shows no marking and no road edge (on the
+default track: the unmarked crossing): a memoryless policy must give one answer to all such views,
+whatever the road does next. Writes benchmarks/results/lane_blind_views_<name>.json
 and a plot beside it.
 """
 
@@ -65,16 +65,17 @@ def main(argv: list[str]) -> int:
     record = prov.record_header(sys.argv, REPO, "CPU") | {
         "benchmark": "lane_blind_views", "run": str(args.run), "track": str(track_path), "camera": f"{cam.height}x{cam.width}",
         "blind_rule": f"no pixel >= {MARKING} in the lower half of the frame", "steering_limit_deg_s": limit, "lanes": {}}
+    policies = {ck: lane_job.restore_policy(run, cfg, checkpoint=ck) for ck in checkpoints}  # each restore builds the env
+    consts = world.camera.constants(np)
     for lane, points in track.lanes.items():
         x, y, yaw, need = centreline_poses(np.asarray(points, float), args.stride, cfg.env.forward_speed_mm_s)
-        frames = np.asarray(world.observe(np, world.camera.constants(np), x, y, yaw,
+        frames = np.asarray(world.observe(np, consts, x, y, yaw,
                                           {k: np.repeat(np.asarray(v)[None], len(x), 0) for k, v in params.items()},
                                           np.arange(len(x), dtype=np.uint32)))
         blind = (frames[:, 0, frames.shape[2] // 2:, :] >= MARKING).sum(axis=(1, 2)) == 0
         entry = {"x_mm": x.round(1).tolist(), "y_mm": y.round(1).tolist(), "required_deg_s": need.round(2).tolist(),
                  "blind": blind.tolist(), "blind_share": float(blind.mean()), "checkpoints": {}}
-        for ck in checkpoints:
-            pol, obs_stats = lane_job.restore_policy(run, cfg, checkpoint=ck)
+        for ck, (pol, obs_stats) in policies.items():
             mu, _, _ = head.distribution(pol, obs_stats, jnp.asarray(frames))
             steer = np.tanh(np.asarray(mu)[:, 0]) * limit
             err = np.abs(steer - need)

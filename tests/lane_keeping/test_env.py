@@ -92,7 +92,7 @@ def test_mjx_robot_tracks_the_kinematic_model():
     assert rate == pytest.approx(30.0, rel=0.25)
 
 
-def test_rewind_restarts_a_failed_training_episode_at_the_entry_of_an_earlier_box():
+def test_rewind_restarts_a_failed_training_episode_at_the_entry_of_an_earlier_box(kinematic_env):
     """env.rewind_boxes=2: a robot that drives straight off the first bend starts again where it
     entered the box two before the one it failed in, with the rules counting from that box, and the
     new episode is marked a rewind; off by default."""
@@ -120,8 +120,7 @@ def test_rewind_restarts_a_failed_training_episode_at_the_entry_of_an_earlier_bo
     assert int(boxes[end]) == target
     assert bool(rewound[end]) and not bool(rewound[end - 1]), "the new episode is marked a rewind (train/rewound)"
 
-    default = LaneKeepingEnv(LaneEnvConfig(backend="kinematic"))
-    assert "box_entries" not in default.reset(jax.random.PRNGKey(0)).info, "off by default: the seed's resets, bit for bit"
+    assert "box_entries" not in kinematic_env.reset(jax.random.PRNGKey(0)).info, "off by default: the seed's resets, bit for bit"
 
 
 def test_truncate_at_flags_laps_and_the_step_cap_as_time_limits_and_nothing_else(kinematic_env):
