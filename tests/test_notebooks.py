@@ -3,8 +3,8 @@
 It is executed the way `pytest --nbmake notebooks/lane_keeping.ipynb` executes it (nbclient, an
 ipykernel `python3` kernel, the notebook's folder as working directory), but driven from here so
 the test can also look at what came out: the figures the notebook displays and the files it
-writes. Outputs go to a temporary folder through `LANE_KEEPING_NOTEBOOK_OUT`. The run includes a
-short quick-preset training, so this test takes a few minutes.
+writes. Outputs go to a temporary folder through `LANE_KEEPING_NOTEBOOK_OUT`; the notebook's
+quick-preset training is shortened further through `LANE_KEEPING_NOTEBOOK_OVERRIDES`.
 """
 
 import json
@@ -17,6 +17,9 @@ from nbclient import NotebookClient
 
 NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "lane_keeping.ipynb"
 
+# the notebook's training, shortened (4 updates, 3 evaluations, shorter eval episodes): the test checks
+# what the notebook shows and writes, not how far the policy gets
+SHORT_RUN = "ppo.total_env_steps=8192 loop.eval_every_chunks=2 eval.max_steps=400"
 OWN_FIGURES = 5  # track map, clean frames, randomised grid, quick-preset frames, reward terms of the scripted drive
 RUN_PNGS = ("plots/learning_curves.png", "plots/diagnostics.png", "eval/last-carolo_default/seed0_failure_histogram.png",
             "eval/last-carolo_default/seed0_trajectories.png")
@@ -33,6 +36,7 @@ def test_notebook_runs_and_shows_its_figures(tmp_path, monkeypatch):
     # One test, not a fixture shared by several: under `pytest -n 2` those could land on two workers
     # and run the notebook twice.
     monkeypatch.setenv("LANE_KEEPING_NOTEBOOK_OUT", str(tmp_path))
+    monkeypatch.setenv("LANE_KEEPING_NOTEBOOK_OVERRIDES", SHORT_RUN)
     monkeypatch.setenv("PATH", os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", ""))  # the kernelspec starts `python`
     monkeypatch.delenv("MPLBACKEND", raising=False)  # a non-inline backend would swallow the figures
     nb = nbformat.read(NOTEBOOK, as_version=4)
@@ -61,6 +65,8 @@ def test_notebook_runs_and_shows_its_figures(tmp_path, monkeypatch):
 
 
 FIELD_GRAPH_NOTEBOOK = NOTEBOOK.parent / "field_graph.ipynb"
+# one 20-step chunk per phase (the preset's chunk, so its compiled update is the one the quick-pipeline test loads)
+FIELD_GRAPH_SHORT_RUN = " ".join(f"train.{p}.steps=20" for p in ("phase1", "phase2", "phase3a", "phase3b"))
 FIELD_GRAPH_FIGURES = 5  # losses, the three views, slots + predicted graph, ground-truth graph, field slice
 
 
@@ -72,6 +78,7 @@ def test_field_graph_notebook_is_stored_without_outputs():
 
 def test_field_graph_notebook_runs_and_answers_its_queries(tmp_path, monkeypatch):
     monkeypatch.setenv("FIELD_GRAPH_NOTEBOOK_OUT", str(tmp_path))
+    monkeypatch.setenv("FIELD_GRAPH_NOTEBOOK_OVERRIDES", FIELD_GRAPH_SHORT_RUN)
     monkeypatch.setenv("PATH", os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", ""))
     monkeypatch.delenv("MPLBACKEND", raising=False)
     nb = nbformat.read(FIELD_GRAPH_NOTEBOOK, as_version=4)
