@@ -14,6 +14,11 @@ network:
   conv_strides: []
   hidden: [64, 32]
   pool: 2
+  # The steering mean is odd under a left-right flip of the frame (network.mirror), so views that
+  # look the same mirrored (the bare road inside the unmarked crossing) steer straight by
+  # construction; without it the value these views got drifted during training and most runs
+  # ended off the road there (benchmarks/results/lane_quick_preset_stability_cpu.json).
+  mirror: [-1]
 ppo:
   num_envs: 64
   unroll_length: 32

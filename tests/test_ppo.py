@@ -246,6 +246,30 @@ def test_annealing_a_state_dependent_std_is_refused_by_name():
         fns.init(jax.random.PRNGKey(0))
 
 
+@pytest.mark.parametrize("log_std", ["global", "state"])
+def test_a_mirrored_net_turns_the_other_way_on_the_mirrored_frame_and_goes_straight_on_a_symmetric_one(log_std):
+    from mjxlab.config import ConfigError
+    from mjxlab.nets.actor_critic import ActorCritic, NetworkConfig
+
+    cfg = NetworkConfig(conv_features=(4,), conv_kernels=(3,), conv_strides=(2,), hidden=(16,), pool=2, log_std=log_std,
+                        mirror=(-1.0, 1.0))  # a turn and a speed
+    net = ActorCritic.from_config(cfg, action_size=2)
+    frames = jax.random.uniform(jax.random.PRNGKey(0), (3, 1, 12, 16))
+    params = net.init(jax.random.PRNGKey(1), frames)
+    params = jax.tree.map(lambda p: p + 0.3 * jax.random.normal(jax.random.PRNGKey(2), p.shape), params)  # not near 0
+    mu, log_std_x, _ = net.apply(params, frames)
+    mu_flip, log_std_flip, _ = net.apply(params, jnp.flip(frames, axis=-1))
+    assert np.all(np.abs(np.asarray(mu)) > 1e-4)
+    np.testing.assert_allclose(mu_flip, mu * jnp.array([-1.0, 1.0]), atol=1e-6)
+    np.testing.assert_allclose(log_std_flip, log_std_x, atol=1e-6)
+    symmetric = jnp.concatenate([frames[..., :8], jnp.flip(frames[..., :8], axis=-1)], axis=-1)
+    assert float(jnp.abs(net.apply(params, symmetric)[0][:, 0]).max()) < 1e-6  # no turn on a mirror-symmetric frame
+    with pytest.raises(ConfigError, match="one per dimension"):
+        ActorCritic.from_config(cfg, action_size=1)
+    with pytest.raises(ConfigError, match="network.mirror"):
+        ActorCritic.from_config(NetworkConfig(kind="mlp", mirror=(-1.0,)))
+
+
 def test_time_limit_stops_as_at_the_end_with_a_final_checkpoint(tmp_path):
     from mjxlab.run import loop as loop_lib
     from mjxlab.run.checkpoint import Checkpointer

@@ -12,6 +12,13 @@
 
 The pixel trunk may average-pool first (`pool`) so that a quick CPU preset can run a smaller
 internal resolution behind the same 120x160 contract.
+
+`mirror` (pixel observations): the task is symmetric under a left-right flip of the image, with
+action dimension i mapped to `mirror[i] * a_i` (-1: a signed turn, +1: e.g. a speed). The mean is
+then built to respect it exactly: mu(x) = (m(x) + mirror * m(flip x)) / 2 (and the state std
+head symmetric). A frame that looks the same mirrored, such as the bare floor inside an unmarked
+crossing, then gets the neutral action (0 steering) by construction instead of whatever the
+states that share its pixels taught the net. The value head is unchanged.
 """
 
 from __future__ import annotations
@@ -46,6 +53,7 @@ class NetworkConfig:
     value_hidden: tuple[int, ...] = ()  # MLP layers of a separate value trunk; () = the same as `hidden`
     log_std: str = "global"  # global | per_dim | state
     pool: int = 1  # pixel: average-pool factor applied to the image first (1 = full resolution)
+    mirror: tuple[float, ...] = ()  # pixel: per action dim, -1 or +1 under a left-right image flip; () = no symmetry
     dtype: str = "float32"  # compute dtype: float32 or bfloat16 (params stay float32)
 
 
@@ -58,6 +66,9 @@ def check(cfg: NetworkConfig) -> None:
         raise ConfigError(f"network.activation = {cfg.activation!r}; valid: {', '.join(ACTIVATIONS)}")
     if not (len(cfg.conv_features) == len(cfg.conv_kernels) == len(cfg.conv_strides)):
         raise ConfigError("network.conv_features, conv_kernels and conv_strides must have the same length")
+    if cfg.mirror and (cfg.kind != "pixel" or any(m not in (-1.0, 1.0) for m in cfg.mirror)):
+        raise ConfigError(f"network.mirror = {list(cfg.mirror)}: it needs network.kind=pixel and one -1 or +1 per action "
+                          "dimension (-1: the action changes sign when the image is mirrored left-right); [] = off")
     if cfg.value_hidden and cfg.shared_trunk:
         raise ConfigError("network.value_hidden sizes a separate value trunk: set network.shared_trunk=false too")
 
@@ -125,28 +136,38 @@ class ActorCritic(nn.Module):
     action_size: int = 1
     log_std_mode: str = "global"
     std_init: float = 0.35
+    mirror: tuple[float, ...] = ()  # NetworkConfig.mirror
 
     @classmethod
     def from_config(cls, cfg: NetworkConfig, action_size: int = 1, std_init: float = 0.35) -> "ActorCritic":
         check(cfg)
+        if cfg.mirror and len(cfg.mirror) != action_size:
+            raise ConfigError(f"network.mirror has {len(cfg.mirror)} entries for {action_size} action dimension(s): give one per dimension")
         value_trunk = None if cfg.shared_trunk else make_trunk(cfg, cfg.value_hidden or cfg.hidden)
-        return cls(make_trunk(cfg), value_trunk, action_size, cfg.log_std, std_init)
+        return cls(make_trunk(cfg), value_trunk, action_size, cfg.log_std, std_init, tuple(cfg.mirror))
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         x = self.trunk(obs)
+        x_flip = self.trunk(jnp.flip(obs, axis=-1)) if self.mirror else None  # the same trunk, its parameters shared
         dtype = x.dtype
         a = self.action_size
         # Layer order (mean head, value head, then the state std head) keeps the seed network's
         # parameter names of earlier checkpoints: Dense_0 is the mean, Dense_1 the value.
-        mu = nn.Dense(a, dtype=dtype, kernel_init=nn.initializers.orthogonal(0.01))(x).astype(jnp.float32)
+        mean_head = nn.Dense(a, dtype=dtype, kernel_init=nn.initializers.orthogonal(0.01))
+        mu = mean_head(x).astype(jnp.float32)
+        if self.mirror:
+            mu = 0.5 * (mu + jnp.asarray(self.mirror, jnp.float32) * mean_head(x_flip).astype(jnp.float32))
         features = x if self.value_trunk is None else self.value_trunk(obs)
         value = nn.Dense(1, dtype=dtype)(features)[:, 0].astype(jnp.float32)
         if self.log_std_mode == "state":
             # softplus(raw) + floor, with raw initialised so that the scale starts at std_init
             raw_init = math.log(math.expm1(max(self.std_init - STATE_STD_MIN, 1e-6)))
-            raw = nn.Dense(a, dtype=dtype, kernel_init=nn.initializers.orthogonal(0.01),
-                           bias_init=nn.initializers.constant(raw_init))(x).astype(jnp.float32)
+            std_head = nn.Dense(a, dtype=dtype, kernel_init=nn.initializers.orthogonal(0.01),
+                                bias_init=nn.initializers.constant(raw_init))
+            raw = std_head(x).astype(jnp.float32)
+            if self.mirror:
+                raw = 0.5 * (raw + std_head(x_flip).astype(jnp.float32))
             log_std = jnp.log(jax.nn.softplus(raw) + STATE_STD_MIN)
         else:
             shape = (1,) if self.log_std_mode == "global" else (a,)
