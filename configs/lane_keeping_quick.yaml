@@ -16,7 +16,7 @@ network:
   pool: 2
   # The steering mean is odd under a left-right flip of the frame (network.mirror), so views that
   # look the same mirrored (the bare road inside the unmarked crossing) steer straight by
-  # construction; without it the value these views got drifted during training and most runs
+  # construction; without it the steering these views got drifted during training and most runs
   # ended off the road there (benchmarks/results/lane_quick_preset_stability_cpu.json).
   mirror: [-1]
 ppo:
