@@ -65,7 +65,7 @@ def test_notebook_runs_and_shows_its_figures(tmp_path, monkeypatch):
 
 
 FIELD_GRAPH_NOTEBOOK = NOTEBOOK.parent / "field_graph.ipynb"
-# one 20-step chunk per phase (the preset's chunk, so its compiled update is the one the quick-pipeline test loads)
+# one chunk per phase: 20 steps, the preset's chunk length, so only the step counts differ from the preset
 FIELD_GRAPH_SHORT_RUN = " ".join(f"train.{p}.steps=20" for p in ("phase1", "phase2", "phase3a", "phase3b"))
 FIELD_GRAPH_FIGURES = 5  # losses, the three views, slots + predicted graph, ground-truth graph, field slice
 
