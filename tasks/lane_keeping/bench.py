@@ -184,9 +184,9 @@ def main(argv: list[str]) -> int:
                       f"build {r['build_s']:.0f} s, compile {r['compile_s']:.0f} s)", flush=True)
                 record["results"].append(r)
                 record["load_average_end"] = provenance.loadavg()
-            if args.out:  # written after each size, so a run cut short keeps what it measured
-                args.out.parent.mkdir(parents=True, exist_ok=True)
-                args.out.write_text(json.dumps(record, indent=1))
+                if args.out:  # written after each size, so a run cut short keeps what it measured
+                    args.out.parent.mkdir(parents=True, exist_ok=True)
+                    args.out.write_text(json.dumps(record, indent=1))
     elif name == "lane_ppo":
         from mjxlab import config as config_lib
 
