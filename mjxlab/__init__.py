@@ -1,2 +1,33 @@
 """mjxlab: massively parallel robot learning on JAX/MJX, ending on real robots."""
+
+import os as _os
+from importlib import metadata as _metadata
+
 __version__ = "0.1.0"
+
+# jaxlib versions whose XLA knows the flag below (an unknown flag in XLA_FLAGS aborts the process)
+_YNN_FLAG_JAXLIB = ((0, 10), (0, 11))
+
+
+def _plain_xla_kernels_on_cpu() -> None:
+    """Keep XLA:CPU's own kernels instead of its experimental YNNPACK fusions.
+
+    XLA:CPU hands fused dot + reduce subgraphs (e.g. a pooled frame into a small MLP) to YNNPACK,
+    which ran the quick lane preset's policy 5x and its PPO update 1.6x slower than XLA's own
+    kernels on 2 cores (docs/performance.md). This sets `--xla_cpu_experimental_ynn_fusion_type=`
+    (none) unless XLA_FLAGS already names it (set it yourself to choose) or MJXLAB_XLA_DEFAULTS=0.
+    It takes effect if it runs before JAX creates its CPU backend, as importing mjxlab first does.
+    The flag only concerns the CPU backend.
+    """
+    flags = _os.environ.get("XLA_FLAGS", "")
+    if "ynn_fusion_type" in flags or _os.environ.get("MJXLAB_XLA_DEFAULTS", "1") == "0":
+        return
+    try:
+        major_minor = tuple(int(p) for p in _metadata.version("jaxlib").split(".")[:2])
+    except (_metadata.PackageNotFoundError, ValueError):
+        return
+    if major_minor in _YNN_FLAG_JAXLIB:
+        _os.environ["XLA_FLAGS"] = f"{flags} --xla_cpu_experimental_ynn_fusion_type=".strip()
+
+
+_plain_xla_kernels_on_cpu()

@@ -16,6 +16,8 @@ import tempfile
 
 import pytest
 
+import mjxlab  # noqa: F401  (its XLA:CPU defaults, set before any test creates a JAX backend)
+
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the first process of the session (the controller under xdist)
     _CACHE_DIR = tempfile.mkdtemp(prefix="mjxlab-test-jax-cache-")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE_DIR
