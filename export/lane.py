@@ -19,7 +19,7 @@ import math
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -121,23 +121,46 @@ def record_observations(cfg, fn, count: int, seed: int = 0) -> np.ndarray:
     return frames.reshape((-1, 1, HEIGHT, WIDTH))[: max(count, env.num_spawns)]
 
 
-def drive_sim(steer, track: str, limit_deg: float, max_steps: int, speed_mm_s: float = 150.0) -> list[float]:
-    """Deterministic closed loop in the robot-side simulator from every spawn; progress per spawn.
+def drive_sim(policies: dict[str, Callable[[np.ndarray], int]], track: str, limit_deg: float, max_steps: int,
+              speed_mm_s: float = 150.0) -> tuple[dict[str, list[float]], dict[str, int]]:
+    """Deterministic closed loops in the robot-side simulator from every spawn: progress per policy and spawn.
 
-    `steer(frame_u8 [120,160]) -> int` deg/s. One control period per step, as the robot runner's
-    fixed-rate loop runs in sim time, with the step budget of `mjxlab eval` (`eval.max_steps`).
+    A policy maps a u8 frame [120, 160] to its steering command (int deg/s). One control period per
+    step, as the robot runner's fixed-rate loop runs in sim time, with the step budget of
+    `mjxlab eval` (`eval.max_steps`). The first policy drives; each other one is asked for its
+    command on the same frames, and where it gave the very same command at every step its loop from
+    that spawn is the same loop (the simulator is deterministic), so it is driven on its own only
+    from the spawns where a command differed. Also returns, per other policy, that count of spawns.
     """
     sim = LaneSim.from_track_file(resolve_track(track), max_steps=max_steps, steer_limit_deg=limit_deg)
-    progress = []
+    lead, *others = policies
+    progress: dict[str, list[float]] = {name: [] for name in policies}
+    redriven = dict.fromkeys(others, 0)
     for spawn in range(len(sim.spawns)):
-        sim.reset(spawn)
-        for _ in range(max_steps):
-            if sim.episode_done:
-                break
-            sim.set_speed(int(round(speed_mm_s)), steer(sim.gray_frame()))
-            sim.advance(CONTROL_PERIOD_MS)
-        progress.append(sim.progress)
-    return progress
+        agreed = _drive_from(sim, spawn, policies[lead], {name: policies[name] for name in others}, max_steps, speed_mm_s)
+        progress[lead].append(sim.progress)
+        for name in others:
+            if not agreed[name]:
+                _drive_from(sim, spawn, policies[name], {}, max_steps, speed_mm_s)
+                redriven[name] += 1
+            progress[name].append(sim.progress if not agreed[name] else progress[lead][-1])
+    return progress, redriven
+
+
+def _drive_from(sim: LaneSim, spawn: int, steer, shadows: dict, max_steps: int, speed_mm_s: float) -> dict[str, bool]:
+    """One episode from `spawn` steered by `steer`; per shadow policy, whether it gave the same command on every frame."""
+    sim.reset(spawn)
+    agreed = dict.fromkeys(shadows, True)
+    for _ in range(max_steps):
+        if sim.episode_done:
+            break
+        frame = sim.gray_frame()
+        command = steer(frame)
+        for name, shadow in shadows.items():
+            agreed[name] = agreed[name] and shadow(frame) == command
+        sim.set_speed(int(round(speed_mm_s)), command)
+        sim.advance(CONTROL_PERIOD_MS)
+    return agreed
 
 
 def _progress_summary(progress: list[float]) -> dict:
@@ -262,18 +285,24 @@ def export_policy(cfg, params, obs_stats, out: Path, opset: int = 17, quantize: 
     # The ONNX side decodes through the robot runtime (LanePolicy.preprocess/act); the JAX side
     # gets the same u8/255 frame and the same int(clip(limit * tanh(mu))).
     max_steps = cfg.eval.max_steps
-    drive = lambda steer: drive_sim(steer, cfg.env.track, limit, max_steps, cfg.env.forward_speed_mm_s)  # noqa: E731
+    drive = lambda policies: drive_sim(policies, cfg.env.track, limit, max_steps, cfg.env.forward_speed_mm_s)  # noqa: E731
     if closed_loop:
-        jax_cl = _progress_summary(drive(lambda f: steering_command(float(jit_fn(gray_to_obs(f))[0][0, 0]), limit)[0]))
-        onnx_cl = _progress_summary(drive(lambda f: policy.act(policy.preprocess(f)).steer_cmd))
+        progress, redriven = drive({
+            "onnx": lambda f: policy.act(policy.preprocess(f)).steer_cmd,
+            "jax": lambda f: steering_command(float(np.asarray(jit_fn(gray_to_obs(f))[0])[0, 0]), limit)[0],
+        })
+        onnx_cl, jax_cl = _progress_summary(progress["onnx"]), _progress_summary(progress["jax"])
         diff = abs(jax_cl["progress_mean"] - onnx_cl["progress_mean"])
-        say(f"closed loop in the robot-side simulator from {len(jax_cl['progress'])} spawns: mean progress JAX "
-            f"{jax_cl['progress_mean']:.3f}, ONNX {onnx_cl['progress_mean']:.3f} ({'ok' if diff <= 0.02 else 'NOT ok'}, within 0.02)")
+        spawns = len(onnx_cl["progress"])
+        say(f"closed loop in the robot-side simulator from {spawns} spawns: mean progress JAX "
+            f"{jax_cl['progress_mean']:.3f}, ONNX {onnx_cl['progress_mean']:.3f} ({'ok' if diff <= 0.02 else 'NOT ok'}, within 0.02); "
+            f"the same command on every frame from {spawns - redriven['jax']} of {spawns} spawns")
         report["closed_loop"] = {
-            "track": str(cfg.env.track), "spawns": len(jax_cl["progress"]), "max_steps": max_steps,
+            "track": str(cfg.env.track), "spawns": spawns, "max_steps": max_steps,
             "jax_progress": jax_cl["progress"], "onnx_progress": onnx_cl["progress"],
             "jax_progress_mean": jax_cl["progress_mean"], "onnx_progress_mean": onnx_cl["progress_mean"],
             "abs_diff_mean_progress": float(diff), "ok": bool(diff <= 0.02),
+            "spawns_with_identical_commands": spawns - redriven["jax"],
         }
     if quantize == "int8":
         q_path = quantize_int8(out, out.with_name(out.stem + ".int8.onnx"), frames)
@@ -287,7 +316,7 @@ def export_policy(cfg, params, obs_stats, out: Path, opset: int = 17, quantize: 
             "latency_int8_1thread": latency_ms(q_policy.session, frames),
         }
         if closed_loop:
-            int8.update(_progress_summary(drive(lambda f: q_policy.act(q_policy.preprocess(f)).steer_cmd)))
+            int8.update(_progress_summary(drive({"int8": lambda f: q_policy.act(q_policy.preprocess(f)).steer_cmd})[0]["int8"]))
             int8["abs_diff_mean_progress_vs_fp32"] = float(abs(int8["progress_mean"] - report["closed_loop"]["onnx_progress_mean"]))
         int8["latency_gain"] = report["latency_fp32_1thread"]["p50_ms"] / max(int8["latency_int8_1thread"]["p50_ms"], 1e-9)
         # keep int8 only if it holds up: steering within 2 deg at p99 and the same closed-loop progress

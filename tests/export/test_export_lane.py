@@ -50,6 +50,20 @@ def test_parity_report_recorded_observations_and_closed_loop(exported):
     assert report["latency_fp32_1thread"]["p50_ms"] > 0
 
 
+def test_a_policy_that_matches_the_driver_on_every_frame_shares_its_loop_and_one_that_differs_is_driven_alone():
+    from mjxlab.export.lane import drive_sim
+
+    track, limit, steps = "default", 90.0, 40
+    by_brightness = lambda f: 30 if f.mean() > 128 else -30  # noqa: E731 - reads the frame
+    twin = lambda f: 30 if f.mean() > 128 else -30  # noqa: E731 - the same commands
+    straight = lambda f: 0  # noqa: E731
+    progress, redriven = drive_sim({"lead": by_brightness, "twin": twin, "straight": straight}, track, limit, steps)
+    alone, _ = drive_sim({"straight": straight}, track, limit, steps)
+    assert redriven == {"twin": 0, "straight": len(progress["lead"])}
+    assert progress["twin"] == progress["lead"]
+    assert progress["straight"] == alone["straight"] != progress["lead"]
+
+
 def test_model_is_contract_valid_opset_17(exported):
     _, _, out, report = exported
     model = onnx.load(str(out))
