@@ -1,0 +1,28 @@
+"""Importing mjxlab picks XLA:CPU's own kernels over YNNPACK fusions, unless the user chose (docs/performance.md)."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+import mjxlab
+
+FLAG = "--xla_cpu_experimental_ynn_fusion_type="
+
+
+@pytest.mark.parametrize("before, opt_out, after", [
+    (None, None, FLAG),
+    ("--xla_force_host_platform_device_count=4", None, "--xla_force_host_platform_device_count=4 " + FLAG),
+    ("--xla_cpu_experimental_ynn_fusion_type=dot", None, "--xla_cpu_experimental_ynn_fusion_type=dot"),  # the user's choice stays
+    (None, "0", None),  # MJXLAB_XLA_DEFAULTS=0: XLA_FLAGS untouched
+])
+def test_the_ynn_flag_is_added_once_and_never_over_the_users_choice(monkeypatch, before, opt_out, after):
+    for name, value in (("XLA_FLAGS", before), ("MJXLAB_XLA_DEFAULTS", opt_out)):
+        if value is None:
+            monkeypatch.delenv(name, raising=False)
+        else:
+            monkeypatch.setenv(name, value)
+    mjxlab._plain_xla_kernels_on_cpu()
+    mjxlab._plain_xla_kernels_on_cpu()  # idempotent
+    assert os.environ.get("XLA_FLAGS") == after
