@@ -140,10 +140,12 @@ def drive_sim(policies: dict[str, Callable[[np.ndarray], int]], track: str, limi
         agreed = _drive_from(sim, spawn, policies[lead], {name: policies[name] for name in others}, max_steps, speed_mm_s)
         progress[lead].append(sim.progress)
         for name in others:
-            if not agreed[name]:
+            if agreed[name]:
+                progress[name].append(progress[lead][-1])
+            else:
                 _drive_from(sim, spawn, policies[name], {}, max_steps, speed_mm_s)
                 redriven[name] += 1
-            progress[name].append(sim.progress if not agreed[name] else progress[lead][-1])
+                progress[name].append(sim.progress)
     return progress, redriven
 
 

@@ -20,8 +20,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[2]
 from mjxlab.run import provenance
+
+REPO = Path(__file__).resolve().parents[2]
 
 VARIANTS = {"plain_xla (mjxlab default)": {}, "ynn_fusions (XLA default)": {"MJXLAB_XLA_DEFAULTS": "0"}}
 
