@@ -29,11 +29,14 @@ lane-profile)
     --out $OUT/lane_update_profile.json 2>&1 | log
   ;;
 lane-brax)
-  # brax PPO on the same env, budget and network compute, shared trunk and separate trunks (brax's layout)
-  timeout ${BRAX_S:-280} mjxlab bench lane_brax configs/lane_keeping.yaml ppo.total_env_steps=${BRAX_STEPS:-4000000} \
-    loop.progress_bar=false eval.seeds=1 export.on_finish=false --out $OUT/lane_brax.json 2>&1 | log
-  timeout ${BRAX_S:-280} mjxlab bench lane_brax configs/lane_keeping.yaml ppo.total_env_steps=${BRAX_STEPS:-4000000} \
-    network.shared_trunk=false loop.progress_bar=false eval.seeds=1 export.on_finish=false --out $OUT/lane_brax_separate.json 2>&1 | log
+  # brax PPO on the same env, budget and network compute, shared trunk and separate trunks (brax's layout);
+  # the kinematic backend by default, so the env is nearly free and the ratio is trainer against trainer
+  for layout in ${BRAX_LAYOUTS:-shared separate}; do
+    [ $layout = separate ] && trunk=false || trunk=true
+    timeout ${BRAX_S:-280} mjxlab bench lane_brax configs/lane_keeping.yaml env.backend=${BRAX_BACKEND:-kinematic} \
+      ppo.total_env_steps=${BRAX_STEPS:-4000000} network.shared_trunk=$trunk loop.progress_bar=false eval.seeds=1 \
+      export.on_finish=false --out $OUT/lane_brax_${layout}.json 2>&1 | log
+  done
   ;;
 lane-competence)
   # 5 seeds of the full config vmapped in one program, under a wall-clock limit; eval on carolo_alt
