@@ -35,6 +35,11 @@ PHASE_METRICS = {
 class PhaseConfig:
     steps: int = 1000
     lr: float = 3e-4
+    # constant (the seed's) | cosine: from lr (after warmup_steps of linear ramp) down to
+    # lr * final_lr_fraction at the phase's last step
+    lr_schedule: str = "constant"
+    warmup_steps: int = 0
+    final_lr_fraction: float = 0.05
     log_every: int = 100  # optimiser steps per chunk of the host loop (one metrics row each)
     eval_every: int = 0  # steps between held-out evaluations (rounded to whole chunks); 0 = only at the end of the phase
     checkpoint_every: int = 1000  # steps (rounded to whole chunks)
@@ -66,6 +71,8 @@ class EndToEndConfig:
     warmup_lr: float = 3e-5
     lr: float = 3e-4
     refine_lr: float = 1e-4
+    lr_schedule: str = "constant"  # constant | cosine: the joint segment's lr decays to lr * final_lr_fraction
+    final_lr_fraction: float = 0.05
     supervised_weight: float = 1.0
     contrastive_weight: float = 1.0
     align_weight: float = 1.0
@@ -109,6 +116,7 @@ class Config:
 
 
 PRNG_IMPLS = ("rbg", "threefry2x32", "unsafe_rbg")
+LR_SCHEDULES = ("constant", "cosine")
 
 
 def make_key(cfg: Config, seed: int) -> jax.Array:
@@ -133,7 +141,19 @@ def check(cfg: Config) -> None:
         raise ConfigError(f"train.batch_size={cfg.train.batch_size}: contrastive phases need >= 2 scenes per batch")
     if cfg.eval.scenes < 4:
         raise ConfigError(f"eval.scenes={cfg.eval.scenes}: the physics probe needs >= 4 held-out scenes")
+    for name in STAGED_PHASES:
+        pc: PhaseConfig = getattr(cfg.train, name)
+        if pc.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"train.{name}.lr_schedule={pc.lr_schedule!r}; use one of {', '.join(LR_SCHEDULES)}")
+        if not 0 <= pc.warmup_steps < max(pc.steps, 1):
+            raise ConfigError(f"train.{name}.warmup_steps={pc.warmup_steps} must be >= 0 and below the phase's steps ({pc.steps})")
+        if not 0 <= pc.final_lr_fraction <= 1:
+            raise ConfigError(f"train.{name}.final_lr_fraction={pc.final_lr_fraction} must lie in [0, 1]")
     e = cfg.end_to_end
+    if e.lr_schedule not in LR_SCHEDULES:
+        raise ConfigError(f"end_to_end.lr_schedule={e.lr_schedule!r}; use one of {', '.join(LR_SCHEDULES)}")
+    if not 0 <= e.final_lr_fraction <= 1:
+        raise ConfigError(f"end_to_end.final_lr_fraction={e.final_lr_fraction} must lie in [0, 1]")
     if not (0 <= e.warmup_fraction and 0 <= e.refine_fraction and e.warmup_fraction + e.refine_fraction < 1):
         raise ConfigError("end_to_end.warmup_fraction and refine_fraction must be >= 0 with a sum < 1 "
                           f"(got {e.warmup_fraction} + {e.refine_fraction}): the joint phase needs steps")

@@ -35,12 +35,19 @@ def new_learner(cfg: Config, params: dict, tx: optax.GradientTransformation, key
     return Learner(params, tx.init(params), jnp.zeros((), jnp.int32), jax.random.key_data(key))
 
 
+def phase_lr(pc: PhaseConfig) -> optax.ScalarOrSchedule:
+    """The phase's learning rate over its own optimiser steps (each phase starts a fresh optimiser)."""
+    if pc.lr_schedule == "constant":
+        return pc.lr
+    return optax.warmup_cosine_decay_schedule(0.0, pc.lr, pc.warmup_steps, max(pc.steps, 1), pc.lr * pc.final_lr_fraction)
+
+
 def staged_optimizer(cfg: Config, phase: str) -> optax.GradientTransformation:
     pc: PhaseConfig = getattr(cfg.train, phase)
     trainable = staged_trainable(phase)
     labels = lambda params: jax.tree_util.tree_map_with_path(lambda p, _: "train" if trainable(p) else "frozen", params)  # noqa: E731
     return optax.chain(optax.clip_by_global_norm(cfg.train.grad_clip),
-                       optax.multi_transform({"train": optax.adamw(pc.lr, weight_decay=cfg.train.weight_decay),
+                       optax.multi_transform({"train": optax.adamw(phase_lr(pc), weight_decay=cfg.train.weight_decay),
                                               "frozen": optax.set_to_zero()}, labels))
 
 
@@ -51,7 +58,13 @@ def e2e_segment(cfg: Config, step: jax.Array) -> jax.Array:
 
 def e2e_optimizer(cfg: Config) -> optax.GradientTransformation:
     e = cfg.end_to_end
-    lr = lambda count: jnp.array([e.warmup_lr, e.lr, e.refine_lr])[e2e_segment(cfg, count)]  # noqa: E731
+    warm, joint, _ = e2e_steps(cfg)
+    if e.lr_schedule == "cosine":
+        joint_lr = optax.cosine_decay_schedule(e.lr, max(joint, 1), e.final_lr_fraction)
+    else:
+        joint_lr = lambda count: e.lr  # noqa: E731
+    lr = lambda count: jnp.stack([jnp.asarray(e.warmup_lr, jnp.float32), jnp.asarray(joint_lr(jnp.maximum(count - warm, 0)), jnp.float32),  # noqa: E731
+                                  jnp.asarray(e.refine_lr, jnp.float32)])[e2e_segment(cfg, count)]
     return optax.chain(optax.clip_by_global_norm(cfg.train.grad_clip), optax.adamw(lr, weight_decay=cfg.train.weight_decay))
 
 

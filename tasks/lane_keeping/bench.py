@@ -143,8 +143,11 @@ def side_by_side(cfg) -> dict:
     run = RunDir.create(tempfile.mkdtemp(), "side_by_side", cfg)
     t = time.time()
     summary = job.train(replace(cfg, export=replace(cfg.export, on_finish=False)), run)
+    rows = [r for r in run.read_metrics() if r.get("wall_clock_s", 0.0) > 0.0]  # chunk rows, the first after the compile
     ours = {"wall_clock_s": time.time() - t, "train_wall_clock_s": summary["train_wall_clock_s"],
-            "env_steps_per_s": cfg.ppo.total_env_steps / summary["train_wall_clock_s"],
+            "env_steps_per_s": summary["env_steps"] / summary["train_wall_clock_s"],
+            "steady_env_steps_per_s": (rows[-1]["env_steps"] - rows[0]["env_steps"]) / max(rows[-1]["wall_clock_s"] - rows[0]["wall_clock_s"], 1e-9)
+            if len(rows) >= 2 else float("nan"),
             "progress_median": summary["final_eval"]["progress_median"], "lap_completion_rate": summary["final_eval"]["lap_completion_rate"]}
     peer = brax_peer.train_brax(cfg, cfg.ppo.total_env_steps, num_evals=3)
     env, _, _ = job.make_evaluator(cfg, cfg.eval.seeds)
@@ -156,10 +159,14 @@ def side_by_side(cfg) -> dict:
     rollout = eval_lib.make_rollout(env, policy, cfg.eval.seeds, cfg.eval.max_steps, cfg.eval.trajectory_stride)
     episodes = jax.device_get(jax.jit(rollout)(peer["params"][1], jax.random.PRNGKey(12345)))
     brax_eval = eval_lib.summarize(episodes, env.world)
-    theirs = {"wall_clock_s": peer["wall_clock_s"], "env_steps_per_s": peer["env_steps_per_s"],
+    theirs = {"wall_clock_s": peer["wall_clock_s"], "env_steps_per_s": peer["env_steps_per_s"], "steady_env_steps_per_s": peer["steady_env_steps_per_s"],
               "progress_median": brax_eval["progress_median"], "lap_completion_rate": brax_eval["lap_completion_rate"]}
     return {"mjxlab": ours, "brax": theirs, "throughput_ratio": ours["env_steps_per_s"] / max(theirs["env_steps_per_s"], 1e-9),
-            "env_steps": cfg.ppo.total_env_steps, "note": "brax trains at a fixed 90 deg/s limit (no schedule); its throughput excludes compilation (between its 2nd and 3rd progress calls); ours is the whole training wall-clock incl. periodic evals",
+            "steady_throughput_ratio": ours["steady_env_steps_per_s"] / max(theirs["steady_env_steps_per_s"], 1e-9),
+            "env_steps": summary["env_steps"],
+            "note": "brax trains at a fixed 90 deg/s limit (no schedule). env_steps_per_s: env steps / the whole training wall-clock incl. "
+                    "compiles and evals, both sides; steady_env_steps_per_s: after the first compiled chunk (ours: first to last chunk row "
+                    "of metrics.jsonl) or training epoch (brax: 2nd to last progress call), with the evals that fall inside (brax: one per progress call; ours: every loop.eval_every_chunks)",
             "progress_values": np.asarray(episodes["progress"]).tolist()}
 
 
@@ -209,7 +216,8 @@ def main(argv: list[str]) -> int:
         record = {**record_header(argv), "benchmark": "lane_brax", "config": config_lib.to_dict(cfg), "results": side_by_side(cfg)}
         r = record["results"]
         print(f"mjxlab PPO {r['mjxlab']['env_steps_per_s']:,.0f} env-steps/s, brax PPO {r['brax']['env_steps_per_s']:,.0f}: "
-              f"ratio {r['throughput_ratio']:.2f}; final progress {r['mjxlab']['progress_median']:.2f} vs {r['brax']['progress_median']:.2f}")
+              f"ratio {r['throughput_ratio']:.2f} (steady {r['mjxlab']['steady_env_steps_per_s']:,.0f} vs "
+              f"{r['brax']['steady_env_steps_per_s']:,.0f}: {r['steady_throughput_ratio']:.2f}); final progress {r['mjxlab']['progress_median']:.2f} vs {r['brax']['progress_median']:.2f}")
     else:
         raise SystemExit(f"unknown lane benchmark {name!r}")
     if args.out:

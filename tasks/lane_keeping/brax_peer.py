@@ -82,6 +82,9 @@ def train_brax(cfg, num_timesteps: int, num_evals: int = 3) -> dict[str, Any]:
         max_grad_norm=p.max_grad_norm, normalize_advantage=True, network_factory=factory, num_evals=num_evals,
         num_eval_envs=16, seed=cfg.loop.seed, progress_fn=lambda step, m: times.append((int(step), time.time() - t0)),
     )
-    (s0, t_first), (s1, t_last) = times[0], times[-1]
-    return {"params": params, "net_cls": net_cls, "wall_clock_s": time.time() - t0,
-            "env_steps_per_s": (s1 - s0) / max(t_last - t_first, 1e-9), "progress_calls": times}
+    wall = time.time() - t0
+    # brax's first progress call is its step-0 eval, before the training step compiles: the steady
+    # rate starts at the second call (after one compiled training epoch and its eval)
+    (s0, t_first), (s1, t_last) = times[1 if len(times) >= 3 else 0], times[-1]
+    return {"params": params, "net_cls": net_cls, "wall_clock_s": wall, "env_steps_per_s": times[-1][0] / wall,
+            "steady_env_steps_per_s": (s1 - s0) / max(t_last - t_first, 1e-9), "progress_calls": times}

@@ -207,3 +207,19 @@ def test_quick_pipeline_trains_every_phase_and_resumes(tmp_path, capsys):
     assert {"grasp_band", "support_chain"} <= set(queries) and "what_if_remove" not in queries
     rows = json.loads((run.eval / "query_rows.json").read_text())["staged"]
     assert len(rows) == queries["objects"] and all("chain_true" in r for r in rows)
+
+
+def test_a_cosine_phase_schedule_ramps_decays_to_its_floor_and_bad_values_are_refused_by_name():
+    cfg = config_lib.load_config(QUICK, ["train.phase1.steps=100", "train.phase1.lr=0.01", "train.phase1.lr_schedule=cosine",
+                                         "train.phase1.warmup_steps=10", "train.phase1.final_lr_fraction=0.1"])
+    fg_config.check(cfg)
+    lr = updates.phase_lr(cfg.train.phase1)
+    assert float(lr(0)) == 0.0 and float(lr(5)) == pytest.approx(0.005) and float(lr(10)) == pytest.approx(0.01)
+    assert float(lr(55)) == pytest.approx(0.01 * (0.1 + 0.9 * 0.5), rel=1e-5)  # half-way down the cosine
+    assert float(lr(100)) == pytest.approx(0.001)
+    assert updates.phase_lr(config_lib.load_config(QUICK).train.phase1) == config_lib.load_config(QUICK).train.phase1.lr  # default: constant
+    for item, match in [("train.phase2.lr_schedule=linear", "train.phase2.lr_schedule='linear'"),
+                        ("train.phase1.warmup_steps=5000", "train.phase1.warmup_steps=5000"),
+                        ("end_to_end.lr_schedule=step", "end_to_end.lr_schedule='step'")]:
+        with pytest.raises(config_lib.ConfigError, match=match):
+            fg_config.check(config_lib.load_config(QUICK, [item]))
