@@ -4,6 +4,8 @@ sizes and step budget, in one run; eval episode reward against env steps and wal
     python benchmarks/playground/vs_brax.py --config configs/playground_cartpole_balance.yaml \
         --config configs/playground_pendulum_swingup.yaml --seeds 3 --steps 1000000 --evals 6
 
+Overrides after the options apply to every config (`ppo.num_envs=2048 ppo.num_epochs=16`: the GPU stage).
+
 Both sides: `ppo.num_envs` envs, one unroll of `ppo.unroll_length` steps per update (brax:
 batch_size = num_envs / num_minibatches), `ppo.num_epochs` epochs of `ppo.num_minibatches`
 minibatches, the config's lr / entropy / discount / reward scaling / observation normalisation,
@@ -117,6 +119,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--steps", type=int, default=0, help="env steps per run (0: the config's ppo.total_env_steps)")
     ap.add_argument("--evals", type=int, default=6)
     ap.add_argument("--name", default="")
+    ap.add_argument("items", nargs="*", help="config overrides key=value for every --config (e.g. ppo.num_envs=2048)")
     ap.add_argument("--out", type=Path, default=Path(os.environ.get("MJXLAB_RESULTS", REPO / "benchmarks" / "results")))
     args = ap.parse_args(argv)
 
@@ -132,7 +135,7 @@ def main(argv: list[str]) -> int:
               "load_average_start": os.getloadavg(), "not_matched": NOT_MATCHED, "results": {}, "configs": {}}
     args.out.mkdir(parents=True, exist_ok=True)
     for path in args.config:
-        overrides = [f"ppo.total_env_steps={args.steps}"] if args.steps else []
+        overrides = list(args.items) + ([f"ppo.total_env_steps={args.steps}"] if args.steps else [])
         cfg = config_lib.load_config(path, overrides)
         name = sources.source_name(cfg.env)
         record["configs"][name] = config_lib.to_dict(cfg)

@@ -35,7 +35,7 @@ class EnvSourceConfig:
     make: str = ""  # "package.module:function" returning a brax Env; called with `kwargs`
     kwargs: dict[str, Any] = field(default_factory=dict)  # brax / make: constructor arguments
     config_overrides: dict[str, Any] = field(default_factory=dict)  # playground: overrides of its env config
-    impl: str = "auto"  # playground physics: jax | warp | auto (jax on CPU, Playground's default on GPU)
+    impl: str = "auto"  # playground physics: jax | warp | auto (jax on CPU or without warp-lang, else Playground's default)
     episode_length: int = 1000
     action_repeat: int = 1
 
@@ -63,6 +63,12 @@ def load_callable(path: str) -> Callable[..., Any]:
         raise ConfigError(str(err)) from None
 
 
+def _warp_installed() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("warp") is not None
+
+
 def make_base_env(cfg: EnvSourceConfig) -> Any:
     """The unwrapped env the config names."""
     kind = _source_kind(cfg)
@@ -75,7 +81,7 @@ def make_base_env(cfg: EnvSourceConfig) -> Any:
             raise ConfigError(f"env.playground={cfg.playground!r} is not a Playground env; e.g. "
                               f"{', '.join(sorted(registry.ALL_ENVS)[:8])}, ... (mujoco_playground.registry.ALL_ENVS)")
         overrides = dict(cfg.config_overrides)
-        impl = cfg.impl if cfg.impl != "auto" else ("jax" if jax.default_backend() == "cpu" else "")
+        impl = cfg.impl if cfg.impl != "auto" else ("jax" if jax.default_backend() == "cpu" or not _warp_installed() else "")
         if impl:
             overrides["impl"] = impl
         return registry.load(cfg.playground, config_overrides=overrides)
