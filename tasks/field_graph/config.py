@@ -36,10 +36,13 @@ class PhaseConfig:
     steps: int = 1000
     lr: float = 3e-4
     # constant (the seed's) | cosine: from lr (after warmup_steps of linear ramp) down to
-    # lr * final_lr_fraction at the phase's last step
+    # lr * final_lr_fraction at the phase's last step, the decay starting at decay_from (a fraction
+    # of the phase: slot attention's assignment of slots to objects forms at the full lr, so a decay
+    # from the start can keep it from forming; see docs/field_graph/pipeline.md)
     lr_schedule: str = "constant"
     warmup_steps: int = 0
     final_lr_fraction: float = 0.05
+    decay_from: float = 0.0
     log_every: int = 100  # optimiser steps per chunk of the host loop (one metrics row each)
     eval_every: int = 0  # steps between held-out evaluations (rounded to whole chunks); 0 = only at the end of the phase
     checkpoint_every: int = 1000  # steps (rounded to whole chunks)
@@ -147,6 +150,8 @@ def check(cfg: Config) -> None:
             raise ConfigError(f"train.{name}.lr_schedule={pc.lr_schedule!r}; use one of {', '.join(LR_SCHEDULES)}")
         if not 0 <= pc.warmup_steps < max(pc.steps, 1):
             raise ConfigError(f"train.{name}.warmup_steps={pc.warmup_steps} must be >= 0 and below the phase's steps ({pc.steps})")
+        if not 0 <= pc.decay_from < 1:
+            raise ConfigError(f"train.{name}.decay_from={pc.decay_from} must lie in [0, 1) (the decay starts after the warm-up in any case)")
         if not 0 <= pc.final_lr_fraction <= 1:
             raise ConfigError(f"train.{name}.final_lr_fraction={pc.final_lr_fraction} must lie in [0, 1]")
     e = cfg.end_to_end

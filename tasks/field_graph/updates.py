@@ -39,7 +39,10 @@ def phase_lr(pc: PhaseConfig) -> optax.ScalarOrSchedule:
     """The phase's learning rate over its own optimiser steps (each phase starts a fresh optimiser)."""
     if pc.lr_schedule == "constant":
         return pc.lr
-    return optax.warmup_cosine_decay_schedule(0.0, pc.lr, pc.warmup_steps, max(pc.steps, 1), pc.lr * pc.final_lr_fraction)
+    start = max(int(round(pc.decay_from * pc.steps)), pc.warmup_steps)
+    ramp = optax.linear_schedule(0.0, pc.lr, pc.warmup_steps) if pc.warmup_steps else optax.constant_schedule(pc.lr)
+    decay = optax.cosine_decay_schedule(pc.lr, max(pc.steps - start, 1), pc.final_lr_fraction)
+    return optax.join_schedules([ramp, decay], [start])
 
 
 def staged_optimizer(cfg: Config, phase: str) -> optax.GradientTransformation:

@@ -218,8 +218,12 @@ def test_a_cosine_phase_schedule_ramps_decays_to_its_floor_and_bad_values_are_re
     assert float(lr(55)) == pytest.approx(0.01 * (0.1 + 0.9 * 0.5), rel=1e-5)  # half-way down the cosine
     assert float(lr(100)) == pytest.approx(0.001)
     assert updates.phase_lr(config_lib.load_config(QUICK).train.phase1) == config_lib.load_config(QUICK).train.phase1.lr  # default: constant
+    held = updates.phase_lr(config_lib.load_config(QUICK, ["train.phase1.steps=100", "train.phase1.lr=0.01", "train.phase1.lr_schedule=cosine",
+                                                           "train.phase1.decay_from=0.5"]).train.phase1)
+    assert float(held(0)) == float(held(50)) == pytest.approx(0.01) and float(held(75)) == pytest.approx(0.00525) and float(held(100)) == pytest.approx(0.0005)
     for item, match in [("train.phase2.lr_schedule=linear", "train.phase2.lr_schedule='linear'"),
                         ("train.phase1.warmup_steps=5000", "train.phase1.warmup_steps=5000"),
+                        ("train.phase3b.decay_from=1.5", "train.phase3b.decay_from=1.5"),
                         ("end_to_end.lr_schedule=step", "end_to_end.lr_schedule='step'")]:
         with pytest.raises(config_lib.ConfigError, match=match):
             fg_config.check(config_lib.load_config(QUICK, [item]))
