@@ -25,8 +25,9 @@ lane-throughput)
   timeout ${PPO_S:-190} mjxlab bench lane_ppo configs/lane_keeping.yaml --chunks 2 --out $OUT/lane_ppo.json 2>&1 | log
   ;;
 lane-profile)
+  # PROFILE_ITEMS: overrides (network.shared_trunk=false: brax's layout); BRAX_UPDATES > 0 traces brax's PPO beside it
   timeout ${PROF_S:-250} python3 benchmarks/gpu/profile_update.py configs/lane_keeping.yaml env.backend=kinematic ppo.updates_per_chunk=1 ${PROFILE_ITEMS:-} \
-    --out $OUT/lane_update_profile.json 2>&1 | log
+    --brax-updates ${BRAX_UPDATES:-0} --out $OUT/lane_update_profile.json 2>&1 | log
   ;;
 lane-brax)
   # brax PPO on the same env, budget and network compute, shared trunk and separate trunks (brax's layout);
