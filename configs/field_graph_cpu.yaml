@@ -16,6 +16,7 @@ encoder:
   latent_dim: 16
   attention_dim: 16
   backbone_features: [8, 16, 16, 32]
+  slot_init_scale: 1.0
   edge_hidden: 16
   edge_dim: 8
 encoder_loss: {sdf_points: 32}
@@ -33,10 +34,11 @@ cross:
 reach: {horizon: 10, max_step: 0.06}
 train:
   batch_size: 16
-  phase1: {steps: 3000, lr: 1.0e-3, log_every: 100, eval_every: 1000, checkpoint_every: 500}
+  time_limit_s: 2700
+  phase1: {steps: 10000, lr: 1.0e-3, lr_schedule: cosine, decay_from: 0.6, log_every: 100, eval_every: 2000, checkpoint_every: 500}
   phase2: {steps: 1500, lr: 3.0e-3, log_every: 100, eval_every: 500, checkpoint_every: 500}
   phase3a: {steps: 1000, lr: 3.0e-3, log_every: 100, eval_every: 500, checkpoint_every: 500}
   phase3b: {steps: 1000, lr: 3.0e-3, log_every: 100, eval_every: 500, checkpoint_every: 500}
 end_to_end: {warmup_lr: 3.0e-4, lr: 3.0e-3, refine_lr: 1.0e-3, log_every: 20, checkpoint_every: 50}
-# query accuracy (mjxlab eval): 16 scenes, no what-if (it compiles the MJX settle); full: 64 with it
-eval: {scenes: 64, query_scenes: 16, query_what_if: false}
+# query accuracy (mjxlab eval): 16 scenes with the what-if query (it compiles the MJX settle)
+eval: {scenes: 64, query_scenes: 16, query_what_if: true}

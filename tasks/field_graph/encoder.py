@@ -51,6 +51,12 @@ class EncoderConfig:
     latent_dim: int = 128
     attention_dim: int = 64
     iterations: int = 3
+    # std of the learned per-slot starting points. Phase 1 sits at uniform attention (mask loss
+    # ~0.29, pose error ~11.5 cm) until the slots split the objects, which some runs do after
+    # ~1000-2000 steps and others not in 4000. The GRU keeps (1 - z) of a slot's state, so near-zero
+    # starts let the first attention round give every slot the same state; larger starts keep them
+    # apart. Evidence so far (docs/field_graph/pipeline.md) is too thin to change the default.
+    slot_init_scale: float = 0.02
     backbone_features: tuple[int, ...] = (32, 64, 128, 256)
     backbone_kernels: tuple[int, ...] = (7, 5, 3, 3)
     backbone_strides: tuple[int, ...] = (2, 2, 2, 2)
@@ -112,12 +118,13 @@ class SlotAttention(nn.Module):
     slot_dim: int
     attention_dim: int
     iterations: int
+    init_scale: float = 0.02
 
     @nn.compact
     def __call__(self, features: jax.Array) -> tuple[jax.Array, jax.Array]:
         """features [B, M, C] -> slots [B, S, D] and the last attention [B, S, M] (sums to 1 over S)."""
         B = features.shape[0]
-        init = self.param("slots_init", nn.initializers.normal(0.02), (self.n_slots, self.slot_dim))
+        init = self.param("slots_init", nn.initializers.normal(self.init_scale), (self.n_slots, self.slot_dim))
         slots = jnp.broadcast_to(init, (B, self.n_slots, self.slot_dim))
         features = nn.LayerNorm(name="input_norm")(features)
         k = nn.Dense(self.attention_dim, use_bias=False, name="key")(features)
@@ -152,7 +159,7 @@ class Encoder(nn.Module):
         if c.position_embedding:
             x = x + nn.Dense(C, name="position_embedding")(_grid_coordinates(h, w))
         x = nn.Dense(C)(nn.relu(nn.Dense(C)(x.reshape(B, h * w, C))))
-        slots, attn = SlotAttention(c.n_slots, c.slot_dim, c.attention_dim, c.iterations, name="slot_attention")(x)
+        slots, attn = SlotAttention(c.n_slots, c.slot_dim, c.attention_dim, c.iterations, c.slot_init_scale, name="slot_attention")(x)
 
         z = nn.Dense(c.latent_dim, name="to_z")(slots)
         pose = nn.Dense(7, name="to_pose")(slots)

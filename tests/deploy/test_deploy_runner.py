@@ -277,7 +277,7 @@ def test_menu_key4_aborts_an_episode_and_train_mode_explores(model):
 def test_model_switching_cycles_the_folder(tmp_path):
     folder = tmp_path / "models"
     a = lane.lane_model(folder / "a.onnx")
-    b = lane.lane_model(folder / "b.onnx", metadata=lane.meta_with(steering_limit_deg="30"))
+    lane.lane_model(folder / "b.onnx", metadata=lane.meta_with(steering_limit_deg="30"))
     c = lane.lane_model(folder / "c.onnx", obs_shape=("N", 1, 60, 80))  # broken: skipped
     loaded = []
 

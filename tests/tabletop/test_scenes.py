@@ -1,7 +1,6 @@
 """Scene family: MJX-settled contacts reproduce the generated support chains and weights."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
