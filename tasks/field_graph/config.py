@@ -37,8 +37,7 @@ class PhaseConfig:
     lr: float = 3e-4
     # constant (the seed's) | cosine: from lr (after warmup_steps of linear ramp) down to
     # lr * final_lr_fraction at the phase's last step, the decay starting at decay_from (a fraction
-    # of the phase: slot attention's assignment of slots to objects forms at the full lr, so a decay
-    # from the start can keep it from forming; see docs/field_graph/pipeline.md)
+    # of the phase; docs/field_graph/pipeline.md)
     lr_schedule: str = "constant"
     warmup_steps: int = 0
     final_lr_fraction: float = 0.05

@@ -59,16 +59,22 @@ def e2e_segment(cfg: Config, step: jax.Array) -> jax.Array:
     return (step >= warm).astype(jnp.int32) + (step >= warm + joint).astype(jnp.int32)
 
 
-def e2e_optimizer(cfg: Config) -> optax.GradientTransformation:
+def e2e_lr(cfg: Config) -> Callable[[jax.Array], jax.Array]:
+    """Learning rate per end-to-end step: warm-up, joint (constant or cosine over the segment), refinement."""
     e = cfg.end_to_end
     warm, joint, _ = e2e_steps(cfg)
-    if e.lr_schedule == "cosine":
-        joint_lr = optax.cosine_decay_schedule(e.lr, max(joint, 1), e.final_lr_fraction)
-    else:
-        joint_lr = lambda count: e.lr  # noqa: E731
-    lr = lambda count: jnp.stack([jnp.asarray(e.warmup_lr, jnp.float32), jnp.asarray(joint_lr(jnp.maximum(count - warm, 0)), jnp.float32),  # noqa: E731
-                                  jnp.asarray(e.refine_lr, jnp.float32)])[e2e_segment(cfg, count)]
-    return optax.chain(optax.clip_by_global_norm(cfg.train.grad_clip), optax.adamw(lr, weight_decay=cfg.train.weight_decay))
+    joint_lr = optax.cosine_decay_schedule(e.lr, max(joint, 1), e.final_lr_fraction) if e.lr_schedule == "cosine" else optax.constant_schedule(e.lr)
+
+    def lr(count):
+        count = jnp.asarray(count)
+        per_segment = [jnp.float32(e.warmup_lr), jnp.asarray(joint_lr(jnp.maximum(count - warm, 0)), jnp.float32), jnp.float32(e.refine_lr)]
+        return jnp.stack(per_segment)[e2e_segment(cfg, count)]
+
+    return lr
+
+
+def e2e_optimizer(cfg: Config) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(cfg.train.grad_clip), optax.adamw(e2e_lr(cfg), weight_decay=cfg.train.weight_decay))
 
 
 def e2e_weights(cfg: Config, segment: jax.Array) -> tuple[dict, dict]:

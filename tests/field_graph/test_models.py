@@ -221,6 +221,12 @@ def test_a_cosine_phase_schedule_ramps_decays_to_its_floor_and_bad_values_are_re
     held = updates.phase_lr(config_lib.load_config(QUICK, ["train.phase1.steps=100", "train.phase1.lr=0.01", "train.phase1.lr_schedule=cosine",
                                                            "train.phase1.decay_from=0.5"]).train.phase1)
     assert float(held(0)) == float(held(50)) == pytest.approx(0.01) and float(held(75)) == pytest.approx(0.00525) and float(held(100)) == pytest.approx(0.0005)
+    e2e = config_lib.load_config(QUICK, ["end_to_end.lr_schedule=cosine", "end_to_end.final_lr_fraction=0.1"])
+    warm, joint, refine = fg_config.e2e_steps(e2e)
+    e2e_lr, e = updates.e2e_lr(e2e), e2e.end_to_end
+    assert float(e2e_lr(0)) == pytest.approx(e.warmup_lr) and float(e2e_lr(warm)) == pytest.approx(e.lr)
+    assert float(e2e_lr(warm + joint - 1)) == pytest.approx(0.1 * e.lr, rel=0.05)  # the joint segment decays ...
+    assert float(e2e_lr(warm + joint)) == pytest.approx(e.refine_lr)  # ... and the refinement keeps its own rate
     for item, match in [("train.phase2.lr_schedule=linear", "train.phase2.lr_schedule='linear'"),
                         ("train.phase1.warmup_steps=5000", "train.phase1.warmup_steps=5000"),
                         ("train.phase3b.decay_from=1.5", "train.phase3b.decay_from=1.5"),
