@@ -4,8 +4,9 @@
 
 Compiles and runs the chunk once, traces the next one, and writes the ops with the most total time
 (per trace process: host threads and each device stream) with their share of the traced time, so a
-record says which kernels bound the update. Works on CPU too (the host process holds the XLA ops). `--brax-updates N` also traces brax's PPO
-on the same env and network for N updates, so the two updates' kernels sit side by side.
+record says which kernels bound the update. Works on CPU too (the host process holds the XLA ops).
+`--brax-updates N` also traces brax's PPO on the same env and network for N updates, so the two
+updates' kernels sit side by side.
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 
 
-def summarise(trace_file: Path, top: int) -> dict:
+def summarise(trace_file: Path, top: int) -> tuple[dict, dict]:
+    """(top ops per trace process, total event ms per trace process) of one trace file."""
     events = json.load(gzip.open(trace_file))["traceEvents"]
     names = {e["pid"]: e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
     per_process: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)

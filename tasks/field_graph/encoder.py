@@ -118,7 +118,7 @@ class SlotAttention(nn.Module):
     slot_dim: int
     attention_dim: int
     iterations: int
-    init_scale: float = 0.02
+    init_scale: float  # EncoderConfig.slot_init_scale
 
     @nn.compact
     def __call__(self, features: jax.Array) -> tuple[jax.Array, jax.Array]:
