@@ -1,11 +1,11 @@
 # MuJoCo Playground's CartpoleBalance (dm_control suite) on mjxlab's PPO, CPU-sized.
 # Playground's published brax_ppo_config for it (mujoco_playground.config.dm_control_suite_params)
-# with the batch scaled to a CPU: 2048 -> 256 envs, one unroll of 30 steps per update in 8
-# minibatches (brax: batch_size 32 x 8 minibatches = 256 envs), 16 -> 4 epochs; discount 0.995,
+# with the batch scaled to a CPU: 2048 -> 256 envs, one unroll of 30 steps per update (16 on
+# the GPU) in 8 minibatches (brax: batch_size 32 x 8 minibatches = 256 envs), 16 -> 4 epochs; discount 0.995,
 # lr 1e-3, entropy 0.01, reward scaling 10, observation normalisation, episodes of 1000 steps.
 # The network is brax's PPO default (policy 4x32, value 5x256, swish, state-dependent std).
-# On a GPU, Playground's full budget: ppo.num_envs=2048 ppo.num_minibatches=32 ppo.num_epochs=16
-# ppo.total_env_steps=60_000_000 (benchmarks/playground/vs_brax.py runs brax PPO beside it).
+# On a GPU, Playground's full budget and batch: ppo.num_envs=2048 ppo.unrolls_per_update=16
+# ppo.num_minibatches=32 ppo.num_epochs=16 ppo.total_env_steps=60_000_000 (benchmarks/playground/vs_brax.py runs brax PPO beside it).
 task: ppo
 env:
   playground: CartpoleBalance

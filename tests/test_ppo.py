@@ -310,3 +310,21 @@ def test_per_env_minibatches_learn_the_toy_task_too(toy_run):
     assert abs(float(per_env["train/reward_mean"]) - float(metrics["train/reward_mean"])) < 0.05  # as good as the global split
     with pytest.raises(ValueError, match="minibatch_split"):
         ppo.make_train(replace(cfg, minibatch_split="by_time"), _ToyEnv(64), Net())
+
+
+def test_several_unrolls_per_update_follow_one_another_with_one_policy_and_learn(toy_run):
+    cfg, _, first, _, metrics = toy_run
+    two = replace(cfg, unroll_length=2, unrolls_per_update=2, total_env_steps=cfg.total_env_steps)
+    fns_two = ppo.make_train(two, _ToyEnv(64), Net())
+    fns_one = ppo.make_train(replace(cfg, unroll_length=4), _ToyEnv(64), Net())
+    assert fns_two.steps_per_update == fns_one.steps_per_update == 64 * 4  # brax: batch_size * num_minibatches = num_envs * 2
+    assert fns_two.num_updates == fns_one.num_updates
+    after_two, _ = jax.jit(fns_two.update)(fns_two.init(jax.random.PRNGKey(0)))
+    after_one, _ = jax.jit(fns_one.update)(fns_one.init(jax.random.PRNGKey(0)))
+    # 2 unrolls of 2 steps act as one of 4 (same policy, same action noise), so the envs end where they would
+    np.testing.assert_array_equal(after_two.env_state.info["rng"], after_one.env_state.info["rng"])
+    np.testing.assert_allclose(after_two.env_state.obs, after_one.env_state.obs)
+    _, learned = jax.jit(fns_two.update_chunk)(fns_two.init(jax.random.PRNGKey(0)))
+    assert float(learned["train/reward_mean"]) > float(first["train/reward_mean"]) + 0.1
+    with pytest.raises(ValueError, match="unrolls_per_update"):
+        ppo.make_train(replace(cfg, unrolls_per_update=0), _ToyEnv(64), Net())

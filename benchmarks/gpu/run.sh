@@ -52,12 +52,13 @@ lane-variants)
   done
   ;;
 playground)
-  # mjxlab PPO vs brax PPO at Playground's full dm_control_suite budget (60M env steps, 2048 envs, 32 minibatches,
-  # 16 epochs), the same env object and hyperparameters, one config per call (PG_CONFIG), PG_SEEDS seeds each side;
+  # mjxlab PPO vs brax PPO at Playground's published dm_control_suite config (brax_ppo_config: 60M env steps, 2048
+  # envs, batch_size 1024 x 32 minibatches = 16 unrolls of 30 steps per update, 16 epochs), the same env object and
+  # hyperparameters, one config per call (PG_CONFIG), PG_SEEDS seeds each side; 61 updates, 6 per chunk: 10 evals.
   # env.impl auto picks MJX's jax impl on both sides (warp-lang is not carried)
   timeout ${PG_S:-560} python3 benchmarks/playground/vs_brax.py --config ${PG_CONFIG:-configs/playground_cartpole_balance.yaml} \
     --seeds ${PG_SEEDS:-1} --steps ${PG_STEPS:-60000000} --evals 10 --name ${PG_NAME:-gpu} --out $OUT \
-    ppo.num_envs=2048 ppo.num_minibatches=32 ppo.num_epochs=16 ppo.updates_per_chunk=${PG_CHUNK:-20} 2>&1 | log
+    ppo.num_envs=2048 ppo.unrolls_per_update=16 ppo.num_minibatches=32 ppo.num_epochs=16 ppo.updates_per_chunk=${PG_CHUNK:-6} 2>&1 | log
   ;;
 lane-competence)
   # 5 seeds of the full config vmapped in one program, under a wall-clock limit; eval on carolo_alt

@@ -93,7 +93,10 @@ class PPOConfig:
     """Seed 004's PPO constants by default; the wide-batch knobs are the first block."""
 
     num_envs: int = 4096
-    unroll_length: int = 32  # steps per env per update; batch = num_envs * unroll_length
+    unroll_length: int = 32  # steps per env per unroll; GAE bootstraps at the end of each unroll
+    # unrolls per update, one after another with the same policy: batch = num_envs * unroll_length *
+    # unrolls_per_update (brax's batch_size * num_minibatches = num_envs * unrolls_per_update)
+    unrolls_per_update: int = 1
     num_minibatches: int = 8
     # "global": each epoch's minibatches are a random permutation of the whole batch (the seed's).
     # "per_env": each minibatch holds every env at a random 1/num_minibatches of its steps, so when
@@ -144,7 +147,11 @@ def exploration_std(cfg: PPOConfig, progress: jax.Array) -> jax.Array:
 
 
 def num_updates(cfg: PPOConfig) -> int:
-    return max(1, cfg.total_env_steps // (cfg.num_envs * cfg.unroll_length))
+    return max(1, cfg.total_env_steps // steps_per_update(cfg))
+
+
+def steps_per_update(cfg: PPOConfig) -> int:
+    return cfg.num_envs * cfg.unroll_length * cfg.unrolls_per_update
 
 
 # ----------------------------------------------------------------------------- state
@@ -291,11 +298,14 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
     carries `info["train_progress"]`, the trainer writes training progress in [0, 1] there before
     each step. `network.apply(params, obs) -> (mu [B, A], log_std [B, A], value [B])`.
     """
+    if cfg.unrolls_per_update < 1:
+        raise ConfigError(f"ppo.unrolls_per_update = {cfg.unrolls_per_update}; it must be >= 1")
     total_updates = num_updates(cfg)
-    batch_size = cfg.num_envs * cfg.unroll_length
+    batch_size = steps_per_update(cfg)
     if batch_size % cfg.num_minibatches:
         raise ConfigError(
-            f"ppo.num_envs * ppo.unroll_length = {batch_size} is not divisible by ppo.num_minibatches = {cfg.num_minibatches}"
+            f"ppo.num_envs * ppo.unroll_length * ppo.unrolls_per_update = {batch_size} is not divisible by "
+            f"ppo.num_minibatches = {cfg.num_minibatches}"
         )
     if cfg.entropy_estimate not in ENTROPY_ESTIMATES:
         raise ConfigError(f"ppo.entropy_estimate = {cfg.entropy_estimate!r}; valid: {', '.join(ENTROPY_ESTIMATES)}")
@@ -346,8 +356,9 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
         u = mu if rng is None else mu + jnp.exp(log_std) * jax.random.normal(rng, mu.shape)
         return u, jnp.tanh(u), squashed_log_prob(u, mu, log_std), value
 
-    # --- rollout: unroll_length steps of every env under lax.scan
+    # --- rollout: unrolls_per_update unrolls of unroll_length steps of every env under lax.scan
     def rollout(state: TrainState) -> tuple[TrainState, Transition, jax.Array]:
+        """(state, trajectory [K, T, num_envs, ...], value after each unroll [K, num_envs])."""
         progress = jnp.full((cfg.num_envs,), progress_of(state.update))
 
         def step(carry, _):
@@ -369,10 +380,23 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
             )
             return (next_state, rng), transition
 
-        (env_state, rng), traj = jax.lax.scan(step, (state.env_state, state.rng), None, cfg.unroll_length)
-        traj = jax.tree.map(lambda x: shard_env_axis(x, 1), traj)  # [T, num_envs, ...]
-        _, _, _, last_value = act(state.params, state.obs_stats, env_state.obs, None)
+        def unroll(carry, _):
+            (env_state, rng), traj = jax.lax.scan(step, carry, None, cfg.unroll_length)
+            _, _, _, last_value = act(state.params, state.obs_stats, env_state.obs, None)
+            return (env_state, rng), (traj, last_value)
+
+        carry = (state.env_state, state.rng)
+        if cfg.unrolls_per_update == 1:
+            (env_state, rng), out = unroll(carry, None)
+            traj, last_value = jax.tree.map(lambda x: x[None], out)
+        else:
+            (env_state, rng), (traj, last_value) = jax.lax.scan(unroll, carry, None, cfg.unrolls_per_update)
         return state.replace(env_state=env_state, rng=rng), traj, last_value
+
+    def merge_unrolls(x: jax.Array) -> jax.Array:
+        """[K, T, num_envs, ...] -> [T, num_envs * K, ...]: each unroll of each env one column (env-major,
+        so a device's envs stay one block when the env axis is sharded)."""
+        return shard_env_axis(jnp.moveaxis(x, 0, 2).reshape((x.shape[1], x.shape[2] * x.shape[0]) + x.shape[3:]), 1)
 
     # --- loss on one minibatch
     def loss_fn(params, obs_stats, batch, rng):
@@ -414,7 +438,7 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
     # --- update: rollout, advantages, epochs with approx-KL early stop
     def update(state: TrainState) -> tuple[TrainState, dict]:
         state, traj, last_value = rollout(state)
-        reward = traj.reward * cfg.reward_scale
+        reward = traj.reward * cfg.reward_scale  # [K, T, num_envs]
         return_stats, running_return = state.return_stats, state.running_return
         if cfg.normalize_rewards:
 
@@ -423,9 +447,12 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
                 ret = ret * cfg.gamma * (1.0 - d) + r
                 return ret, ret
 
-            running_return, returns_seen = jax.lax.scan(accumulate, running_return, (reward, traj.done))
+            in_time_order = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731  the unrolls follow one another
+            running_return, returns_seen = jax.lax.scan(accumulate, running_return, (in_time_order(reward), in_time_order(traj.done)))
             return_stats = return_stats.update(returns_seen)
             reward = reward / return_stats.std
+        traj, reward = jax.tree.map(merge_unrolls, (traj, reward))
+        last_value = shard_env_axis(jnp.moveaxis(last_value, 0, 1).reshape(-1), 0)
         adv, ret = generalized_advantages(reward, traj.value, traj.done, last_value, cfg.gamma, cfg.gae_lambda, traj.truncation)
         if cfg.normalize_advantages:
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
