@@ -333,17 +333,19 @@ class SceneQuery:
     def predicted(cls, beliefs: FieldBeliefs, scene_cfg: scenes.SceneConfig | None = None,
                   template: scenes.Objects | None = None) -> "SceneQuery":
         """`template` gives MJX primitives for dreaming; its poses, masses and frictions are
-        replaced by the beliefs (so what-if simulates what the robot believes, not the truth), and
-        its objects that the beliefs do not hold to exist are parked off the table."""
+        replaced by the beliefs (so what-if simulates what the robot believes, not the truth), its
+        objects that the beliefs do not hold to exist are parked off the table, and the rest are
+        placed as the believed support relation says (`rest_on_support`)."""
         q = cls(beliefs, scene_cfg)
         if template is not None:
             believed = np.asarray(beliefs.exists) & np.asarray(template.exists)
             summary = [q._summary(k) for k in range(beliefs.pos.shape[0])]
             keep = lambda belief, old: jnp.where(believed.reshape(-1, *[1] * (old.ndim - 1)), belief, old)  # noqa: E731
-            q.scene_objects = park(template.replace(
+            believed_scene = park(template.replace(
                 mass=keep(jnp.array([float(s["mass"][0]) for s in summary], jnp.float32), template.mass),
                 friction=keep(jnp.array([float(s["friction"][0]) for s in summary], jnp.float32), template.friction),
                 pos=keep(beliefs.pos, template.pos), quat=keep(beliefs.quat, template.quat)), ~believed)
+            q.scene_objects = rest_on_support(believed_scene, np.asarray(beliefs.on) & believed[:, None])
         return q
 
     def _summary(self, i: int) -> dict:
@@ -523,6 +525,32 @@ def park(obj: scenes.Objects, mask) -> scenes.Objects:
     return obj.replace(exists=obj.exists & ~mask, pos=jnp.where(mask[:, None], parked, obj.pos),
                        quat=jnp.where(mask[:, None], jnp.array([1.0, 0, 0, 0]), obj.quat),
                        support=jnp.where(mask, scenes.NO_SUPPORT, obj.support))
+
+
+def rest_on_support(obj: scenes.Objects, on, margin: float = 0.5) -> scenes.Objects:
+    """The believed scene made to agree with the believed support relation `on` [N, N+1] before it
+    is simulated: each object rests on what it is believed to rest on (its base on the table, or
+    on its supporter's top face, with its centre within `margin` of that face's half-extent).
+    Poses read from pixels are centimetres off, so a stack that the graph believes in would
+    otherwise often start interpenetrating or hanging over an edge and fall apart in the settle,
+    before anything is removed. Bottom objects first; x-y kept where already supported."""
+    on = np.asarray(on, bool)
+    N = on.shape[0]
+    exists = np.asarray(obj.exists, bool)
+    shape, size = np.asarray(obj.shape), np.asarray(obj.size)
+    pos = np.array(obj.pos, np.float32)
+    half = np.asarray(scenes.half_height(jnp.asarray(shape), jnp.asarray(size)))
+    face = np.where(shape == sdf_lib.BOX, np.minimum(size[:, 0], size[:, 1]), size[:, 0])  # top face half-extent
+    chains = {k: scenes.support_chain(on, k) for k in np.flatnonzero(exists)}
+    for k in sorted(chains, key=lambda k: len(chains[k])):
+        below = chains[k][1] if len(chains[k]) > 1 else TABLE
+        if below == TABLE or not exists[below]:
+            pos[k, 2] = half[k]
+        else:
+            r = margin * face[below]
+            pos[k, :2] = pos[below, :2] + np.clip(pos[k, :2] - pos[below, :2], -r, r)
+            pos[k, 2] = pos[below, 2] + half[below] + half[k]
+    return obj.replace(pos=jnp.asarray(pos))
 
 
 def _supervision(backend: str, head: str) -> str:
