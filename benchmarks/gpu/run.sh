@@ -61,12 +61,16 @@ playground)
     ppo.num_envs=2048 ppo.unrolls_per_update=16 ppo.num_minibatches=32 ppo.num_epochs=16 ppo.updates_per_chunk=${PG_CHUNK:-6} 2>&1 | log
   ;;
 lane-competence)
-  # 5 seeds of the full config vmapped in one program, under a wall-clock limit; eval on carolo_alt
+  # SEEDS seeds of the full config vmapped in one program, under a wall-clock limit; LANE_ITEMS: more overrides
+  # (env.tracks.generate.count=256: train on generated courses, issue "drive any track"); eval on carolo_alt and,
+  # with EVAL_GENERATE (e.g. 1000-1031), on those held-out generated courses
   timeout -s INT $(( ${TRAIN_S:-420} + 150 )) mjxlab sweep configs/lane_keeping.yaml ppo.num_envs=${SWEEP_ENVS:-2048} \
-    loop.time_limit_s=${TRAIN_S:-420} loop.progress_bar=false export.on_finish=false --seeds 0-4 --runs /tmp/runs 2>&1 | log
+    loop.time_limit_s=${TRAIN_S:-420} loop.progress_bar=false export.on_finish=false ${LANE_ITEMS:-} --seeds ${SEEDS:-0-4} \
+    --runs /tmp/runs 2>&1 | log
   r=$(ls -d /tmp/runs/* 2>/dev/null | head -1)
   if [ -n "$r" ]; then
-    timeout 90 mjxlab eval $r --track tasks/lane_keeping/tracks/carolo_alt.json --no-video 2>&1 | log
+    timeout ${EVAL_S:-90} mjxlab eval $r --tracks carolo_alt --no-video 2>&1 | log
+    [ -n "${EVAL_GENERATE:-}" ] && timeout ${EVAL_S:-90} mjxlab eval $r --generate $EVAL_GENERATE --no-video 2>&1 | log
     tar czf $OUT/lane_sweep_run.tgz --exclude=checkpoints -C /tmp/runs .
   fi
   ;;
