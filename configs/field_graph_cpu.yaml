@@ -38,7 +38,7 @@ reach: {horizon: 10, max_step: 0.06}
 train:
   batch_size: 16
   time_limit_s: 2700
-  phase1: {steps: 10000, lr: 1.0e-3, lr_schedule: cosine, decay_from: 0.6, log_every: 100, eval_every: 2000, checkpoint_every: 500}
+  phase1: {steps: 14000, lr: 1.0e-3, lr_schedule: cosine, decay_from: 0.6, log_every: 100, eval_every: 2000, checkpoint_every: 500}
   phase2: {steps: 1500, lr: 3.0e-3, log_every: 100, eval_every: 500, checkpoint_every: 500}
   phase3a: {steps: 1000, lr: 3.0e-3, log_every: 100, eval_every: 500, checkpoint_every: 500}
   phase3b: {steps: 1000, lr: 3.0e-3, log_every: 100, eval_every: 500, checkpoint_every: 500}

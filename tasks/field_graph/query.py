@@ -527,29 +527,24 @@ def park(obj: scenes.Objects, mask) -> scenes.Objects:
                        support=jnp.where(mask, scenes.NO_SUPPORT, obj.support))
 
 
-def rest_on_support(obj: scenes.Objects, on, margin: float = 0.5) -> scenes.Objects:
+def rest_on_support(obj: scenes.Objects, on) -> scenes.Objects:
     """The believed scene made to agree with the believed support relation `on` [N, N+1] before it
-    is simulated: each object rests on what it is believed to rest on (its base on the table, or
-    on its supporter's top face, with its centre within `margin` of that face's half-extent).
-    Poses read from pixels are centimetres off, so a stack that the graph believes in would
-    otherwise often start interpenetrating or hanging over an edge and fall apart in the settle,
-    before anything is removed. Bottom objects first; x-y kept where already supported."""
+    is simulated: an object believed on the table stands on it; one believed on b rests on b's top
+    face, centred. Poses read from pixels are centimetres off (most for stacked objects: more than
+    a top face is wide), so a stack the graph believes in would otherwise often start inside its
+    support or hanging over an edge and fall apart while settling, before anything is removed;
+    centred is the most stable placement the support belief allows. Bottom objects first."""
     on = np.asarray(on, bool)
-    N = on.shape[0]
     exists = np.asarray(obj.exists, bool)
-    shape, size = np.asarray(obj.shape), np.asarray(obj.size)
     pos = np.array(obj.pos, np.float32)
-    half = np.asarray(scenes.half_height(jnp.asarray(shape), jnp.asarray(size)))
-    face = np.where(shape == sdf_lib.BOX, np.minimum(size[:, 0], size[:, 1]), size[:, 0])  # top face half-extent
+    half = np.asarray(scenes.half_height(obj.shape, obj.size))
     chains = {k: scenes.support_chain(on, k) for k in np.flatnonzero(exists)}
     for k in sorted(chains, key=lambda k: len(chains[k])):
         below = chains[k][1] if len(chains[k]) > 1 else TABLE
         if below == TABLE or not exists[below]:
             pos[k, 2] = half[k]
         else:
-            r = margin * face[below]
-            pos[k, :2] = pos[below, :2] + np.clip(pos[k, :2] - pos[below, :2], -r, r)
-            pos[k, 2] = pos[below, 2] + half[below] + half[k]
+            pos[k] = [pos[below, 0], pos[below, 1], pos[below, 2] + half[below] + half[k]]
     return obj.replace(pos=jnp.asarray(pos))
 
 

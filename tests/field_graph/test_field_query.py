@@ -249,7 +249,7 @@ def test_predicted_query_parks_an_object_the_encoder_did_not_see(scene, tiny):
 def test_a_believed_stack_rests_on_its_support_before_the_what_if(scene, tiny):
     # pixels put the ball 4 cm off the block's centre (past its 3 cm edge) and 2 cm too high; the
     # contact belief says it rests on the block: the believed scene puts it there, so removing the
-    # block drops it, as in the real scene
+    # block drops it, as in the real scene, and removing the ball leaves the block
     obj, labels, q = scene
     variables, _ = tiny
     pos = np.asarray(labels.objects.pos).copy()
@@ -260,6 +260,6 @@ def test_a_believed_stack_rests_on_its_support_before_the_what_if(scene, tiny):
     assert p.support_chain(1)["chain"] == [1, 0, -1]
     block, ball = np.asarray(p.scene_objects.pos)
     assert ball[2] == pytest.approx(block[2] + BOX_HALF[2] + BALL_R, abs=1e-6)  # resting on the block's top
-    assert abs(ball[0] - block[0]) <= 0.5 * BOX_HALF[0] + 1e-6 and ball[1] == pytest.approx(pos[1, 1])  # over its face
+    np.testing.assert_allclose(ball[:2], block[:2])  # centred on it
     assert block[2] == pytest.approx(BOX_HALF[2], abs=1e-6)  # the block on the table
     assert p.what_if_remove(0)["falls"] == [1] and p.what_if_remove(1)["falls"] == []
