@@ -1,13 +1,13 @@
 # The field-graph pipeline at the quick sizes with phases long enough to learn on 2 cores.
-# Measured 2026-12-21 (benchmarks/results/field_graph_cpu_preset.json; staged on one core beside the
-# end-to-end run on the other: 27:44, end-to-end 37:18 for the same 13,500 steps). Held-out scenes
+# Measured 2026-12-22 (benchmarks/results/field_graph_cpu_preset.json; staged on one core beside the
+# end-to-end run on the other: 36:41, end-to-end 48:38 for the same 17,500 steps). Held-out scenes
 # hold 2-3 objects with stack_prob 0.7 (27.5 % of objects stacked), so "all on the table" is not
-# near 100 %. Staged: phase 1 pose error 23.3 -> 3.15 cm (goal < 3 cm: missed), contact F1 0 ->
-# 0.81; phase 2 retrieval 0.92 (chance 1/64), hard negatives 0.98 (chance 0.5); phase 3a text
-# retrieval 0.31 (chance 1/64); phase 3b reach success 0.03 (untrained 0.0), reach distance 16 cm;
-# queries from predicted beliefs: support chain 0.80 (baseline 0.725), what-if 0.575 (baseline
-# 0.725: below it). Phase 1 first waits for the slots to split the objects (slot_init_scale below;
-# docs/field_graph/pipeline.md). configs/field_graph_quick.yaml is the 2-minute smoke version of
+# near 100 %. Staged: phase 1 pose error 23.3 -> 2.62 cm, contact F1 0 -> 0.85; phase 2 retrieval
+# 0.95 (chance 1/64), hard negatives 0.97 (chance 0.5); phase 3a text retrieval 0.31 (chance 1/64);
+# phase 3b reach success 0.03 (untrained 0.0), reach distance 16 cm; queries from predicted
+# beliefs: support chain 0.85 (baseline 0.725), what-if 0.725 (baseline 0.725: not above it; the
+# top objects of stacks are missed). Phase 1 first waits for the slots to split the objects
+# (slot_init_scale below; # docs/field_graph/pipeline.md). configs/field_graph_quick.yaml is the 2-minute smoke version of
 # the same sizes; configs/field_graph.yaml the seed's sizes for a GPU.
 task: field_graph
 schedule: staged
