@@ -7,8 +7,8 @@
 # phase 3b reach success 0.03 (untrained 0.0), reach distance 16 cm; queries from predicted
 # beliefs: support chain 0.85 (baseline 0.725), what-if 0.725 (baseline 0.725: not above it; the
 # top objects of stacks are missed). Phase 1 first waits for the slots to split the objects
-# (slot_init_scale below; # docs/field_graph/pipeline.md). configs/field_graph_quick.yaml is the 2-minute smoke version of
-# the same sizes; configs/field_graph.yaml the seed's sizes for a GPU.
+# (slot_init_scale below; docs/field_graph/pipeline.md). configs/field_graph_quick.yaml is the
+# 2-minute smoke version of the same sizes; configs/field_graph.yaml the seed's sizes for a GPU.
 task: field_graph
 schedule: staged
 scenes: {min_objects: 2, max_objects: 3, image_size: 64, labels: generator, stack_prob: 0.7}

@@ -314,7 +314,7 @@ def test_per_env_minibatches_learn_the_toy_task_too(toy_run):
 
 def test_several_unrolls_per_update_follow_one_another_with_one_policy_and_learn(toy_run):
     cfg, _, first, _, metrics = toy_run
-    two = replace(cfg, unroll_length=2, unrolls_per_update=2, total_env_steps=cfg.total_env_steps)
+    two = replace(cfg, unroll_length=2, unrolls_per_update=2)
     fns_two = ppo.make_train(two, _ToyEnv(64), Net())
     fns_one = ppo.make_train(replace(cfg, unroll_length=4), _ToyEnv(64), Net())
     assert fns_two.steps_per_update == fns_one.steps_per_update == 64 * 4  # brax: batch_size * num_minibatches = num_envs * 2

@@ -54,7 +54,7 @@ lane-variants)
 playground)
   # mjxlab PPO vs brax PPO at Playground's published dm_control_suite config (brax_ppo_config: 60M env steps, 2048
   # envs, batch_size 1024 x 32 minibatches = 16 unrolls of 30 steps per update, 16 epochs), the same env object and
-  # hyperparameters, one config per call (PG_CONFIG), PG_SEEDS seeds each side; 61 updates, 6 per chunk: 10 evals.
+  # hyperparameters, one config per call (PG_CONFIG), PG_SEEDS seeds each side; 61 updates round up to 11 chunks of 6 (64.9M steps), an eval after each.
   # env.impl auto picks MJX's jax impl on both sides (warp-lang is not carried)
   timeout ${PG_S:-560} python3 benchmarks/playground/vs_brax.py --config ${PG_CONFIG:-configs/playground_cartpole_balance.yaml} \
     --seeds ${PG_SEEDS:-1} --steps ${PG_STEPS:-60000000} --evals 10 --name ${PG_NAME:-gpu} --out $OUT \

@@ -7,8 +7,8 @@ sizes and step budget, in one run; eval episode reward against env steps and wal
 Overrides after the options apply to every config (`ppo.num_envs=2048 ppo.num_epochs=16`: the GPU stage).
 
 Both sides: `ppo.num_envs` envs, `ppo.unrolls_per_update` unrolls of `ppo.unroll_length` steps per
-update (brax: batch_size = num_envs * unrolls_per_update / num_minibatches), `ppo.num_epochs` epochs
-of `ppo.num_minibatches` minibatches, the config's lr / entropy / discount / reward scaling / observation normalisation,
+update (brax: `mjxlab.rl.ppo.brax_batch_size`), `ppo.num_epochs` epochs of `ppo.num_minibatches`
+minibatches, the config's lr / entropy / discount / reward scaling / observation normalisation,
 brax's network (policy 4x32, value 5x256, swish). What still differs is listed under `not_matched`.
 Our seeds run one after another here too (not vmapped), so throughput compares trainer with trainer.
 Writes benchmarks/results/playground_vs_brax[_NAME].json and a PNG of both curves.
@@ -65,6 +65,7 @@ def theirs(cfg, evals: int, seed: int) -> dict:
     from mujoco_playground import wrapper
 
     from mjxlab.envs import sources
+    from mjxlab.rl import ppo
     from mjxlab.tasks.lane_keeping.brax_peer import _shim_device_put_replicated
 
     _shim_device_put_replicated()
@@ -82,7 +83,7 @@ def theirs(cfg, evals: int, seed: int) -> dict:
     brax_ppo.train(
         environment=sources.make_base_env(cfg.env), wrap_env_fn=wrapper.wrap_for_brax_training,
         num_timesteps=p.total_env_steps, episode_length=cfg.env.episode_length, action_repeat=cfg.env.action_repeat,
-        num_envs=p.num_envs, batch_size=p.num_envs * p.unrolls_per_update // p.num_minibatches, num_minibatches=p.num_minibatches,
+        num_envs=p.num_envs, batch_size=ppo.brax_batch_size(p), num_minibatches=p.num_minibatches,
         unroll_length=p.unroll_length, num_updates_per_batch=p.num_epochs, learning_rate=p.learning_rate,
         entropy_cost=p.entropy_coef, discounting=p.gamma, gae_lambda=p.gae_lambda, clipping_epsilon=p.clip_eps,
         reward_scaling=p.reward_scale, normalize_observations=p.normalize_observations, normalize_advantage=True,

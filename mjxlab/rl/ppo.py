@@ -154,6 +154,12 @@ def steps_per_update(cfg: PPOConfig) -> int:
     return cfg.num_envs * cfg.unroll_length * cfg.unrolls_per_update
 
 
+def brax_batch_size(cfg: PPOConfig) -> int:
+    """brax PPO's `batch_size` for the same batch (brax: batch_size * num_minibatches sequences of
+    unroll_length steps per update = num_envs * unrolls_per_update)."""
+    return cfg.num_envs * cfg.unrolls_per_update // cfg.num_minibatches
+
+
 # ----------------------------------------------------------------------------- state
 
 
@@ -386,7 +392,7 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
             return (env_state, rng), (traj, last_value)
 
         carry = (state.env_state, state.rng)
-        if cfg.unrolls_per_update == 1:
+        if cfg.unrolls_per_update == 1:  # no scan of length 1: the program (and its results) as before the option
             (env_state, rng), out = unroll(carry, None)
             traj, last_value = jax.tree.map(lambda x: x[None], out)
         else:

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from mjxlab.nets.actor_critic import NetworkConfig, PixelTrunk
+from mjxlab.rl import ppo
 
 
 def _shim_device_put_replicated() -> None:
@@ -76,7 +77,7 @@ def train_brax(cfg, num_timesteps: int, num_evals: int = 3) -> dict[str, Any]:
     t0 = time.time()
     _, params, _ = brax_ppo.train(
         environment=LaneKeepingEnv(cfg.env), num_timesteps=num_timesteps, episode_length=cfg.env.max_steps,
-        num_envs=p.num_envs, unroll_length=p.unroll_length, batch_size=p.num_envs * p.unrolls_per_update // p.num_minibatches,
+        num_envs=p.num_envs, unroll_length=p.unroll_length, batch_size=ppo.brax_batch_size(p),
         num_minibatches=p.num_minibatches, num_updates_per_batch=p.num_epochs, learning_rate=p.learning_rate,
         entropy_cost=p.entropy_coef, discounting=p.gamma, gae_lambda=p.gae_lambda, clipping_epsilon=p.clip_eps,
         max_grad_norm=p.max_grad_norm, normalize_advantage=True, network_factory=factory, num_evals=num_evals,
