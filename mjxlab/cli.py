@@ -473,7 +473,8 @@ def main(argv: list[str] | None = None) -> int:
     except FileNotFoundError as err:
         print(f"mjxlab: {err}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # the host loop has saved and said where to resume, where it had started
+        print("mjxlab: interrupted", file=sys.stderr)
         return 130
     except Exception as err:  # noqa: BLE001 - NonFiniteError and friends: one clear line, then the traceback
         from mjxlab.run.loop import NonFiniteError

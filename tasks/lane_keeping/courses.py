@@ -25,7 +25,10 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import multiprocessing
+import os
 import re
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,6 +36,8 @@ import numpy as np
 
 from mjxlab.errors import ConfigError
 from mjxlab_deploy.lanesim.track import Track
+from mjxlab_deploy.lanesim.camera import CameraSpec
+from mjxlab_deploy.lanesim.world import LaneWorld
 
 from . import course_gen
 from .track import DEFAULT_TRACK, TRACKS_DIR
@@ -85,6 +90,28 @@ class CourseSpec:
         track = course_gen.generate_course(self.seed, name=self.name, rules=rules).track
         track.source = f"generated:{self.seed}"
         return track
+
+
+def _build_world(spec: CourseSpec, camera: CameraSpec, texel_mm: float) -> LaneWorld:
+    return LaneWorld.from_track(spec.load(), camera, texel_mm)
+
+
+PARALLEL_FROM_COURSES = 8  # below this, worker processes cost more than they save
+
+
+def build_worlds(specs: tuple[CourseSpec, ...], camera: CameraSpec, texel_mm: float, workers: int | None = None) -> list[LaneWorld]:
+    """Every course loaded and its floor rasterised (~1 s a course, numpy), in `specs`' order. From
+    PARALLEL_FROM_COURSES courses on, in worker processes, one per available core (`workers`:
+    how many; 1: here, one after another); the worlds are the same either way."""
+    if workers is None:
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        workers = workers if len(specs) >= PARALLEL_FROM_COURSES else 1
+    workers = max(1, min(workers, len(specs)))
+    if workers == 1:
+        return [_build_world(spec, camera, texel_mm) for spec in specs]
+    # spawn, not fork: the parent runs JAX's threads, which a forked child must not inherit
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return list(pool.map(_build_world, specs, [camera] * len(specs), [texel_mm] * len(specs)))
 
 
 def resolve_track(name: str, key: str = "env.track") -> Path:
@@ -180,7 +207,7 @@ def course_record(specs: tuple[CourseSpec, ...], tracks: list[Track]) -> dict:
     return {"count": len(courses), "generated_seeds": seed_ranges(seeds) if seeds else "", "courses": courses}
 
 
-__all__ = ["CourseGenerator", "CourseSpec", "TrackSet", "course_record", "courses_label", "course_specs", "held_out_specs", "lap_step_cap",
+__all__ = ["CourseGenerator", "CourseSpec", "TrackSet", "build_worlds", "course_record", "courses_label", "course_specs", "held_out_specs", "lap_step_cap",
            "lane_lengths_mm", "parse_seeds", "resolve_track", "seed_ranges", "training_seeds", "COURSES_FILE", "LAP_MARGIN"]
 
 

@@ -35,7 +35,7 @@ from mjxlab_deploy.lanesim.camera import CameraSpec
 from mjxlab_deploy.lanesim.kinematics import wheel_speeds
 from mjxlab_deploy.lanesim.world import CourseStack, DomainRandomization, LaneWorld, episode_params, motor_model, steer_command
 
-from .courses import CourseSpec, TrackSet, course_specs, resolve_track
+from .courses import CourseSpec, TrackSet, build_worlds, course_specs, resolve_track
 from .robot import make_robot
 
 COURSE_STREAM = 0x636F  # fold_in tag of the reset key's course draw (several courses only: one course draws nothing)
@@ -99,7 +99,7 @@ class LaneKeepingEnv(PixelEnv):
                               f"valid: {', '.join(TRUNCATION_KINDS)} (empty: every end is terminal, the seed's)")
         self.cfg = cfg
         self.course_specs = courses or course_specs(cfg.track, cfg.tracks)
-        self.courses = [LaneWorld.from_track(spec.load(), cfg.camera, cfg.texel_mm) for spec in self.course_specs]
+        self.courses = build_worlds(self.course_specs, cfg.camera, cfg.texel_mm)
         self.world = self.courses[0]  # the course of a one-course env (LaneSim, export, video)
         self.num_courses = len(self.courses)
         self.stack = CourseStack.from_worlds(self.courses)

@@ -100,6 +100,15 @@ def test_stacked_courses_render_and_box_like_each_alone(env):
         np.testing.assert_array_equal(np.asarray(step_s.obs), np.asarray(step_1.obs))
 
 
+def test_courses_built_in_worker_processes_equal_those_built_here(env):
+    specs = env.course_specs
+    there = courses_lib.build_worlds(specs, TINY["camera"], TINY["texel_mm"], workers=2)
+    assert [w.track.name for w in there] == [w.track.name for w in env.courses]  # specs' order kept
+    for here, built in zip(env.courses, there):
+        assert all(np.array_equal(a, b) for a, b in zip(here.camera.texture.levels, built.camera.texture.levels))
+        assert np.array_equal(here.spawns, built.spawns)
+
+
 def test_each_env_draws_its_course_at_reset(env):
     wrapped = wrap_for_training(env)
     state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 48))
