@@ -75,8 +75,9 @@ def main(argv=None):
     a = ap.parse_args(argv)
     cfg = material_grid.Config().push
     out = {"push_config": cfg.__dict__}
-    for n in a.grids:
+    for n in a.grids:  # each figure saved as soon as it is measured: a cut run keeps what it had
         out[f"mjx_{n}x{n}x6"] = mjx_table(cfg, n)
+        save("tabletop_likelihood_table", out)
     cpu = cpu_rollout(cfg, a.cpu_sims)
     out["cpu_rollout"] = cpu
     per_sim_cpu = cpu["run_s"] / cpu["sims"]
