@@ -64,18 +64,20 @@ lane-competence)
   # SEEDS seeds of the full config vmapped in one program, under a wall-clock limit; LANE_ITEMS: more overrides
   # (env.tracks.generate.count=256: train on generated courses, issue "drive any track"); eval on carolo_alt and,
   # with EVAL_GENERATE (e.g. 1000-1031), on those held-out generated courses
-  timeout -s INT $(( ${TRAIN_S:-420} + 150 )) mjxlab sweep configs/lane_keeping.yaml ppo.num_envs=${SWEEP_ENVS:-2048} \
-    loop.time_limit_s=${TRAIN_S:-420} loop.progress_bar=false export.on_finish=false ${LANE_ITEMS:-} --seeds ${SEEDS:-0-4} \
+  # TRAIN_S counts from the loop's start (compiles included); +100 s for the final evals and plots, 2 x EVAL_S after
+  timeout -s INT $(( ${TRAIN_S:-340} + 100 )) mjxlab sweep configs/lane_keeping.yaml ppo.num_envs=${SWEEP_ENVS:-2048} \
+    loop.time_limit_s=${TRAIN_S:-340} loop.progress_bar=false export.on_finish=false ${LANE_ITEMS:-} --seeds ${SEEDS:-0-4} \
     --runs /tmp/runs 2>&1 | log
   r=$(ls -d /tmp/runs/* 2>/dev/null | head -1)
   if [ -n "$r" ]; then
-    timeout ${EVAL_S:-90} mjxlab eval $r --tracks carolo_alt --no-video 2>&1 | log
-    [ -n "${EVAL_GENERATE:-}" ] && timeout ${EVAL_S:-90} mjxlab eval $r --generate $EVAL_GENERATE --no-video 2>&1 | log
+    timeout ${EVAL_S:-55} mjxlab eval $r --tracks carolo_alt --no-video 2>&1 | log
+    [ -n "${EVAL_GENERATE:-}" ] && timeout ${EVAL_S:-55} mjxlab eval $r --generate $EVAL_GENERATE --no-video 2>&1 | log
     tar czf $OUT/lane_sweep_run.tgz --exclude=checkpoints -C /tmp/runs .
   fi
   ;;
 tabletop)
-  timeout ${TABLE_S:-150} python3 benchmarks/tabletop/likelihood_table.py --grids 36 256 --cpu-sims 4000 2>&1 | log
+  # the 36x36x6 table took 3.7 s a run on an H200 (2026-12-24): the 256x256x6 one (50x the pushes) gets one timed run
+  timeout ${TABLE_S:-150} python3 benchmarks/tabletop/likelihood_table.py --grids ${GRIDS:-36 256} --repeats ${REPEATS:-1} --cpu-sims 4000 2>&1 | log
   timeout ${SCENE_S:-150} python3 benchmarks/tabletop/scene_throughput.py --batch 4096 2>&1 | log
   ;;
 act)

@@ -1,7 +1,7 @@
 """Experiment B's MJX likelihood table: 36x36 grid x 6 forces and 256x256 x 6, timed after
 compilation, and the same simulations with CPU MuJoCo (`mujoco.rollout`, all cores) for the ratio.
 
-    python benchmarks/tabletop/likelihood_table.py [--cpu-sims 2000] [--grids 36 256]
+    python benchmarks/tabletop/likelihood_table.py [--cpu-sims 2000] [--grids 36 256] [--repeats 3]
 
 Goal (issue 4): 36x36x6 in <= 1 s of device time, 256x256x6 in <= 10 s, on one H100.
 """
@@ -26,18 +26,18 @@ from mjxlab.tasks.tabletop import physics  # noqa: E402
 from mjxlab.tasks.tabletop.experiments import material_grid  # noqa: E402
 
 
-def mjx_table(cfg, n):
+def mjx_table(cfg, n, repeats):
     c = material_grid.Config(n_mass=n, n_mu=n)
     m, mu = material_grid.grid(c)
     f = np.asarray(c.forces)
     args = [jnp.asarray(np.broadcast_to(x, (n, n, len(f))).reshape(-1), jnp.float32) for x in (m[:, None, None], mu[None, :, None], f[None, None])]
     args.append(jnp.full_like(args[0], cfg.push_time))
-    fn = jax.jit(jax.vmap(physics.make_push_sim(cfg)))
-    t0 = time.perf_counter(); jax.block_until_ready(fn(*args)); compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter(); fn = jax.jit(jax.vmap(physics.make_push_sim(cfg))).lower(*args).compile(); compile_s = time.perf_counter() - t0
     times = []
-    for _ in range(3):
+    for _ in range(repeats):
         t0 = time.perf_counter(); jax.block_until_ready(fn(*args)); times.append(time.perf_counter() - t0)
-    return {"sims": int(args[0].shape[0]), "steps": int(round(cfg.horizon / cfg.timestep)), "compile_s": compile_s, "run_s": min(times)}
+    return {"sims": int(args[0].shape[0]), "steps": int(round(cfg.horizon / cfg.timestep)), "compile_s": compile_s, "run_s": min(times),
+            "runs": len(times)}
 
 
 def cpu_rollout(cfg, n_sims):
@@ -72,11 +72,12 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--grids", type=int, nargs="+", default=[36, 256])
     ap.add_argument("--cpu-sims", type=int, default=2000)
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per grid after its compile (the best is kept)")
     a = ap.parse_args(argv)
     cfg = material_grid.Config().push
     out = {"push_config": cfg.__dict__}
     for n in a.grids:  # each figure saved as soon as it is measured: a cut run keeps what it had
-        out[f"mjx_{n}x{n}x6"] = mjx_table(cfg, n)
+        out[f"mjx_{n}x{n}x6"] = mjx_table(cfg, n, a.repeats)
         save("tabletop_likelihood_table", out)
     cpu = cpu_rollout(cfg, a.cpu_sims)
     out["cpu_rollout"] = cpu
