@@ -77,8 +77,8 @@ lane-competence)
   ;;
 tabletop)
   # the 36x36x6 table took 3.7 s a run on an H200 (2026-12-24): the 256x256x6 one (50x the pushes) gets one timed run
-  timeout ${TABLE_S:-150} python3 benchmarks/tabletop/likelihood_table.py --grids ${GRIDS:-36 256} --repeats ${REPEATS:-1} --cpu-sims 4000 2>&1 | log
-  timeout ${SCENE_S:-150} python3 benchmarks/tabletop/scene_throughput.py --batch 4096 2>&1 | log
+  timeout ${TABLE_S:-150} python3 benchmarks/tabletop/likelihood_table.py --grids ${GRIDS:-36 256} --repeats ${REPEATS:-1} --profile 36 --cpu-sims 4000 2>&1 | log
+  timeout ${SCENE_S:-150} python3 benchmarks/tabletop/scene_throughput.py --batch 4096 --profile 2>&1 | log
   ;;
 act)
   # ours (Flax) vs LeRobot ACT 0.6.1 at the seed's sizes, same demos, each side in its own process

@@ -27,3 +27,13 @@ def save(name: str, figures: dict) -> Path:
     path.write_text(json.dumps({**provenance(), **figures}, indent=1, default=float))
     print(path.read_text())
     return path
+
+
+def profile(fn, top: int = 12) -> dict:
+    """A jax.profiler trace of one call of fn, summarised per trace process (host threads, each
+    device stream): the ops with the most total time and their share (benchmarks/gpu/profile_update.py)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "gpu"))
+    from profile_update import trace_of
+
+    seconds, ops, totals = trace_of(fn, top)
+    return {"traced_call_s": seconds, "process_event_ms": totals, "top_ops": ops}

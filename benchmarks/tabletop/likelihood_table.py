@@ -1,7 +1,7 @@
 """Experiment B's MJX likelihood table: 36x36 grid x 6 forces and 256x256 x 6, timed after
 compilation, and the same simulations with CPU MuJoCo (`mujoco.rollout`, all cores) for the ratio.
 
-    python benchmarks/tabletop/likelihood_table.py [--cpu-sims 2000] [--grids 36 256] [--repeats 3]
+    python benchmarks/tabletop/likelihood_table.py [--cpu-sims 2000] [--grids 36 256] [--repeats 3] [--profile 36]
 
 Goal (issue 4): 36x36x6 in <= 1 s of device time, 256x256x6 in <= 10 s, on one H100.
 """
@@ -20,13 +20,13 @@ import mujoco
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _record import save  # noqa: E402
+from _record import profile, save  # noqa: E402
 
 from mjxlab.tasks.tabletop import physics  # noqa: E402
 from mjxlab.tasks.tabletop.experiments import material_grid  # noqa: E402
 
 
-def mjx_table(cfg, n, repeats):
+def mjx_table(cfg, n, repeats, traced=False):
     c = material_grid.Config(n_mass=n, n_mu=n)
     m, mu = material_grid.grid(c)
     f = np.asarray(c.forces)
@@ -36,8 +36,11 @@ def mjx_table(cfg, n, repeats):
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter(); jax.block_until_ready(fn(*args)); times.append(time.perf_counter() - t0)
-    return {"sims": int(args[0].shape[0]), "steps": int(round(cfg.horizon / cfg.timestep)), "compile_s": compile_s, "run_s": min(times),
-            "runs": len(times)}
+    out = {"sims": int(args[0].shape[0]), "steps": int(round(cfg.horizon / cfg.timestep)), "compile_s": compile_s, "run_s": min(times),
+           "runs": len(times)}
+    if traced:  # where a run's time goes: one more run under the profiler
+        out["profile"] = profile(lambda: jax.block_until_ready(fn(*args)))
+    return out
 
 
 def cpu_rollout(cfg, n_sims):
@@ -73,11 +76,12 @@ def main(argv=None):
     ap.add_argument("--grids", type=int, nargs="+", default=[36, 256])
     ap.add_argument("--cpu-sims", type=int, default=2000)
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per grid after its compile (the best is kept)")
+    ap.add_argument("--profile", type=int, nargs="*", default=[], help="grid sizes whose run is also traced (jax.profiler)")
     a = ap.parse_args(argv)
     cfg = material_grid.Config().push
     out = {"push_config": cfg.__dict__}
     for n in a.grids:  # each figure saved as soon as it is measured: a cut run keeps what it had
-        out[f"mjx_{n}x{n}x6"] = mjx_table(cfg, n, a.repeats)
+        out[f"mjx_{n}x{n}x6"] = mjx_table(cfg, n, a.repeats, n in a.profile)
         save("tabletop_likelihood_table", out)
     cpu = cpu_rollout(cfg, a.cpu_sims)
     out["cpu_rollout"] = cpu

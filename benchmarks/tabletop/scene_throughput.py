@@ -1,7 +1,7 @@
 """Labelled tabletop scenes per second: sample + MJX settle + contacts/support + three 128x128
 RGB-D-segmentation cameras (the analytic ray-cast renderer), batched under one jit.
 
-    python benchmarks/tabletop/scene_throughput.py [--batch 4096] [--size 128] [--settle 60]
+    python benchmarks/tabletop/scene_throughput.py [--batch 4096] [--size 128] [--settle 60] [--profile]
 
 Goal (issue 4): >= 10,000 labelled scenes/s on one H100.
 """
@@ -16,7 +16,7 @@ from pathlib import Path
 import jax
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _record import save  # noqa: E402
+from _record import profile, save  # noqa: E402
 
 from mjxlab.tasks.tabletop import scenes  # noqa: E402
 
@@ -28,6 +28,7 @@ def main(argv=None):
     ap.add_argument("--settle", type=int, default=60)
     ap.add_argument("--max-objects", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--profile", action="store_true", help="trace one more batch (jax.profiler): where its time goes")
     a = ap.parse_args(argv)
     cfg = scenes.SceneConfig(max_objects=a.max_objects, settle_steps=a.settle)
     label = jax.jit(jax.vmap(scenes.make_labeller(cfg, a.size, a.size)))
@@ -38,9 +39,12 @@ def main(argv=None):
         keys = jax.random.split(jax.random.PRNGKey(r + 1), a.batch)
         t0 = time.perf_counter(); jax.block_until_ready(label(keys)); times.append(time.perf_counter() - t0)
     best = min(times)
-    save("tabletop_scene_throughput", {"batch": a.batch, "image_size": a.size, "cameras": 3, "settle_steps": a.settle,
-                                       "max_objects": a.max_objects, "compile_s": compile_s, "batch_s": best,
-                                       "scenes_per_s": a.batch / best, "goal_scenes_per_s": 10000})
+    figures = {"batch": a.batch, "image_size": a.size, "cameras": 3, "settle_steps": a.settle, "max_objects": a.max_objects,
+               "compile_s": compile_s, "batch_s": best, "scenes_per_s": a.batch / best, "goal_scenes_per_s": 10000}
+    save("tabletop_scene_throughput", figures)
+    if a.profile:
+        keys = jax.random.split(jax.random.PRNGKey(a.repeats + 1), a.batch)
+        save("tabletop_scene_throughput", {**figures, "profile": profile(lambda: jax.block_until_ready(label(keys)))})
 
 
 if __name__ == "__main__":
