@@ -74,6 +74,7 @@ class EncoderLossConfig:
     contact_weight: float = 1.0
     contact_pos_weight: float = 3.0  # contacts are rare among object pairs
     mask_weight: float = 1.0
+    mask_match_weight: float = 0.0  # training's matching also pays the slot's attention vs the object's mask (DETR-style); 0: poses alone
     sdf_weight: float = 1.0
     sdf_points: int = 256  # per matched object per step
     sdf_unit: float = 0.01  # m: the SDF loss counts errors in cm
@@ -187,14 +188,26 @@ def pad_objects(x: jax.Array, n_slots: int, fill=0) -> jax.Array:
     return jnp.pad(x, pad, constant_values=fill)
 
 
-def matching_cost(pos, quat, exist_logit, gt_pos, gt_quat, gt_exists, position_unit: float, quat_weight: float):
+def matching_cost(pos, quat, exist_logit, gt_pos, gt_quat, gt_exists, position_unit: float, quat_weight: float,
+                  attention=None, gt_masks=None, mask_weight: float = 0.0):
     """[S, S] cost of giving slot s ground-truth column j (columns past the objects are "no
-    object"): pose distance + BCE(existence = 1) for real objects, BCE(existence = 0) for padding."""
+    object"): pose distance + BCE(existence = 1) for real objects, BCE(existence = 0) for padding.
+    With `attention` [S, M] and the objects' pooled masks `gt_masks` [S, M] (padded), plus
+    `mask_weight` x the attention's BCE against the mask: a slot that already looks at an object
+    keeps it while the poses say little, so the slots can split the scene."""
     d_pos = jnp.sum(((pos[:, None] - gt_pos[None]) / position_unit) ** 2, -1)
     d_quat = 2.0 - 2.0 * jnp.abs(jnp.einsum("sk,jk->sj", quat, gt_quat))
     real = d_pos + quat_weight * d_quat + jax.nn.softplus(-exist_logit)[:, None]
+    if mask_weight and attention is not None:
+        attn = jnp.clip(attention, 1e-6, 1.0 - 1e-6)
+        real = real + mask_weight * mask_bce(attn[:, None], gt_masks[None])
     empty = jnp.broadcast_to(jax.nn.softplus(exist_logit)[:, None], real.shape)
     return jnp.where(gt_exists[None], real, empty)
+
+
+def mask_bce(attn: jax.Array, target: jax.Array) -> jax.Array:
+    """Mean BCE over feature cells [..., M] of attention (clipped into (0, 1)) against cell coverage."""
+    return -(target * jnp.log(attn) + (1.0 - target) * jnp.log1p(-attn)).mean(-1)
 
 
 def assign(cost: jax.Array) -> jax.Array:
@@ -203,11 +216,14 @@ def assign(cost: jax.Array) -> jax.Array:
     return jnp.zeros(cost.shape[1], jnp.int32).at[cols].set(rows.astype(jnp.int32))
 
 
-def match(out: dict, gt, cfg: EncoderConfig, loss_cfg: EncoderLossConfig) -> jax.Array:
-    """Slot index per padded ground-truth column for ONE scene (vmap over the batch)."""
+def match(out: dict, gt, cfg: EncoderConfig, loss_cfg: EncoderLossConfig, masks: jax.Array | None = None) -> jax.Array:
+    """Slot index per padded ground-truth column for ONE scene (vmap over the batch). `masks`
+    [N, H, W]: the objects' masks in the encoded view, for loss_cfg.mask_match_weight (training)."""
     S = cfg.n_slots
+    pooled = None if masks is None else pad_objects(pooled_masks(masks, feature_grid(cfg)), S)
     cost = matching_cost(out["pos"], out["quat"], out["exist_logit"], pad_objects(gt.pos, S), pad_objects(gt.quat, S, 0.0),
-                         pad_objects(gt.exists, S, False), cfg.position_unit, loss_cfg.quat_weight)
+                         pad_objects(gt.exists, S, False), cfg.position_unit, loss_cfg.quat_weight,
+                         out["attention"], pooled, loss_cfg.mask_match_weight if masks is not None else 0.0)
     return assign(jax.lax.stop_gradient(cost))
 
 
@@ -252,8 +268,7 @@ def scene_losses(out: dict, slot_of: jax.Array, scene: data_lib.SceneBatch, view
     grid = feature_grid(cfg)
     target_masks = pooled_masks(scene.masks[view], grid)
     attn = jnp.clip(out["attention"][slot_of], 1e-6, 1.0 - 1e-6)
-    mask_bce = -(target_masks * jnp.log(attn) + (1.0 - target_masks) * jnp.log1p(-attn)).mean(-1)
-    mask = _masked_mean(mask_bce, ex)
+    mask = _masked_mean(mask_bce(attn, target_masks), ex)
 
     keys = jax.random.split(key, N)
     points, true_sdf = jax.vmap(lambda k, s, z: data_lib.sdf_samples(k, s, z, loss_cfg.sdf_points))(keys, gt.shape, gt.size)

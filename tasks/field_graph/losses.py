@@ -12,7 +12,7 @@ from . import text as text_lib
 from . import vectorizer as vec_lib
 from .pipeline import (concat_trees, contrastive_loss, contrastive_vectors, cross_embeddings, encode, encoder_loss, freeze,
                        matched_slots, pick_views, predict_actions, reach_batch, slot_physics, split_tree, temperature, two_views,
-                       vectorize)
+                       vectorize, view_masks)
 
 
 
@@ -21,7 +21,8 @@ def phase1_loss(models, cfg, params, batch, key):
     k_view, k_loss = jax.random.split(key)
     view = jax.random.randint(k_view, (batch.rgb.shape[0],), 0, batch.rgb.shape[1])
     out = encode(models, params, pick_views(batch, view))
-    return encoder_loss(models, cfg, params, batch, out, matched_slots(cfg, out, batch.objects), view, k_loss)
+    slot_of = matched_slots(cfg, out, batch.objects, view_masks(batch, view))
+    return encoder_loss(models, cfg, params, batch, out, slot_of, view, k_loss)
 
 
 def phase2_loss(models, cfg, params, batch, key):
@@ -73,7 +74,7 @@ def e2e_loss(models, cfg, params, batch, key, weights):
     images_a = pick_views(batch, a)
     out = encode(models, params, jnp.concatenate([images_a, pick_views(batch, b)]))
     both = concat_trees(batch, batch)
-    slot_of = matched_slots(cfg, out, both.objects)
+    slot_of = matched_slots(cfg, out, both.objects, jnp.concatenate([view_masks(batch, a), view_masks(batch, b)]))
     (out_a, out_b), (slot_a, slot_b) = split_tree(out, 2), split_tree(slot_of, 2)
     sup, sup_terms = encoder_loss(models, cfg, params, both, out, slot_of, jnp.concatenate([a, b]), k_sup)
     s_a, s_b, hard_a, hard_b = contrastive_vectors(models, cfg, params, batch, out_a, out_b, slot_a, slot_b, k_vec)

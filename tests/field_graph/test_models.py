@@ -66,6 +66,23 @@ def test_hungarian_matching_recovers_a_known_permutation(cfg):
     np.testing.assert_array_equal(np.asarray(perm)[slot_of], np.arange(4))  # column j -> the slot holding j
 
 
+def test_mask_matching_follows_the_attention_when_the_poses_say_nothing(cfg):
+    # every slot predicts the same pose and existence, so poses alone cannot tell the slots
+    # apart; with the mask term, the slot attending each object's cells is given that object
+    S, M = 4, 16
+    gt_pos = jnp.array([[0.1, 0.0, 0.02], [-0.1, 0.1, 0.03], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    gt_exists = jnp.array([True, True, False, False])
+    masks = jnp.zeros((S, M)).at[0, 0:4].set(1.0).at[1, 8:12].set(1.0)  # object 0 in cells 0-3, object 1 in 8-11
+    attention = jnp.full((S, M), 0.1).at[3, 0:4].set(0.7).at[1, 8:12].set(0.7)  # slot 3 looks at object 0, slot 1 at object 1
+    pos = jnp.zeros((S, 3))
+    quat = jnp.tile(jnp.array([1.0, 0.0, 0.0, 0.0]), (S, 1))
+    logits = jnp.zeros(S)
+    args = (pos, quat, logits, gt_pos, quat, gt_exists, cfg.encoder.position_unit, 0.1)
+    slot_of = np.asarray(enc_lib.assign(enc_lib.matching_cost(*args, attention, masks, mask_weight=1.0)))
+    assert slot_of[0] == 3 and slot_of[1] == 1
+    np.testing.assert_array_equal(enc_lib.matching_cost(*args, attention, masks, mask_weight=0.0), enc_lib.matching_cost(*args))
+
+
 def test_info_nce_matches_a_hand_computed_2x2_case():
     a = jnp.array([[1.0, 0.0], [0.0, 1.0]])
     p = jnp.array([[1.0, 0.0], [0.6, 0.8]])
