@@ -33,7 +33,7 @@ from mjxlab.rl.ppo import linear_schedule
 from mjxlab_deploy.lanesim import rules
 from mjxlab_deploy.lanesim.camera import CameraSpec
 from mjxlab_deploy.lanesim.kinematics import wheel_speeds
-from mjxlab_deploy.lanesim.world import CourseStack, DomainRandomization, LaneWorld, episode_params, motor_model, steer_command
+from mjxlab_deploy.lanesim.world import CourseStack, DomainRandomization, episode_params, motor_model, steer_command
 
 from .courses import CourseSpec, TrackSet, build_worlds, course_specs, resolve_track
 from .robot import make_robot
