@@ -69,7 +69,14 @@ def test_push_benchmark_verdict_is_computed_and_certifies(benchmark_runs):
     assert json.loads((d / "metrics.json").read_text())["verdict"] == "certified"
 
 
-def test_push_benchmark_verdict_flips_with_shuffled_states(benchmark_runs):
+def test_push_benchmark_state_information_vanishes_with_shuffled_states(benchmark_runs):
+    # the control: states of other episodes carry nothing, so the state branch no longer beats
+    # the training mean under the certification rule (it does with the true states). Against the
+    # image probe the shuffled verdict depends on how badly that probe extrapolates to the unseen
+    # cameras (at CI sizes worse than the mean: docs/tabletop/fairness_and_certification.md)
     m, _ = benchmark_runs[True]
-    assert not m["certified"], m
-    assert m["ood_state_mae"] > benchmark_runs[False][0]["ood_state_mae"]
+    true_states = benchmark_runs[False][0]
+    assert true_states["constant_vs_state"]["certified"], true_states
+    assert not m["constant_vs_state"]["certified"], m
+    assert m["ood_state_mae"] > true_states["ood_state_mae"]
+    assert m["ood_image_mae"] == true_states["ood_image_mae"]  # the switch touches the state branch alone

@@ -275,7 +275,9 @@ def run_seed(cfg: Config, seed: int) -> dict:
         out[f"{b}_ood_mae"] = float(np.mean(np.abs(preds[b] - y_te)))
     out["ood_gap"] = out["image_ood_mae"] - out["state_ood_mae"]
     cams = np.repeat(np.array(TEST_CAMERAS), len(te))
-    out["_rows"] = [{"seed": seed, "episode": int(e), "camera": c, "target_m": t, "image_pred_m": a, "state_pred_m": b, "cnn_pred_m": k}
+    out["constant_ood_mae"] = float(np.mean(np.abs(y_mu - y_te)))  # the training mean: what a branch without information predicts
+    out["_rows"] = [{"seed": seed, "episode": int(e), "camera": c, "target_m": t, "image_pred_m": a, "state_pred_m": b, "cnn_pred_m": k,
+                     "constant_pred_m": float(y_mu)}
                     for e, c, t, a, b, k in zip(np.concatenate([te, te]), cams, y_te, preds["image"], preds["state"], preds["cnn"])]
     return out
 
@@ -293,11 +295,16 @@ def run(cfg: Config, out_dir: Path) -> dict:
                    cfg.bootstrap, cfg.rho_min)
     cert_cnn = certify(err_cnn - err_state, float(err_cnn.mean()), float(err_state.mean()),
                        [s["cnn_ood_mae"] - s["state_ood_mae"] for s in per_seed], cfg.bootstrap, cfg.rho_min)
+    # the same rule against the training mean: does the state branch carry information out of view at all?
+    err_const = np.array([abs(r["constant_pred_m"] - r["target_m"]) for r in rows])
+    cert_const = certify(err_const - err_state, float(err_const.mean()), float(err_state.mean()),
+                         [s["constant_ood_mae"] - s["state_ood_mae"] for s in per_seed], cfg.bootstrap, cfg.rho_min)
     metrics = {"avg_image_val_mse": float(np.mean([s["image_val_mse"] for s in per_seed])),
                "avg_state_val_mse": float(np.mean([s["state_val_mse"] for s in per_seed])),
                "ood_image_mae": float(err_img.mean()), "ood_state_mae": float(err_state.mean()), "ood_cnn_mae": float(err_cnn.mean()),
                "ood_mae_reduction": cert["rho"], **cert, "verdict": "certified" if cert["certified"] else "not certified",
-               "cnn_vs_state": cert_cnn, "seed_reported_reduction": 0.463, "shuffled_states": cfg.shuffle_states,
+               "ood_constant_mae": float(err_const.mean()), "cnn_vs_state": cert_cnn, "constant_vs_state": cert_const,
+               "seed_reported_reduction": 0.463, "shuffled_states": cfg.shuffle_states,
                "n_ood_pairs": len(rows), "backend": jax.default_backend(), "wall_clock_s": time.time() - t0}
     write_json(out_dir / "metrics.json", metrics)
     write_csv(out_dir / "seed_metrics.csv", per_seed)
