@@ -198,7 +198,7 @@ def matching_cost(pos, quat, exist_logit, gt_pos, gt_quat, gt_exists, position_u
     d_pos = jnp.sum(((pos[:, None] - gt_pos[None]) / position_unit) ** 2, -1)
     d_quat = 2.0 - 2.0 * jnp.abs(jnp.einsum("sk,jk->sj", quat, gt_quat))
     real = d_pos + quat_weight * d_quat + jax.nn.softplus(-exist_logit)[:, None]
-    if mask_weight and attention is not None:
+    if mask_weight and gt_masks is not None:
         attn = jnp.clip(attention, 1e-6, 1.0 - 1e-6)
         real = real + mask_weight * mask_bce(attn[:, None], gt_masks[None])
     empty = jnp.broadcast_to(jax.nn.softplus(exist_logit)[:, None], real.shape)
@@ -220,10 +220,11 @@ def match(out: dict, gt, cfg: EncoderConfig, loss_cfg: EncoderLossConfig, masks:
     """Slot index per padded ground-truth column for ONE scene (vmap over the batch). `masks`
     [N, H, W]: the objects' masks in the encoded view, for loss_cfg.mask_match_weight (training)."""
     S = cfg.n_slots
-    pooled = None if masks is None else pad_objects(pooled_masks(masks, feature_grid(cfg)), S)
+    use_masks = masks is not None and loss_cfg.mask_match_weight > 0
+    pooled = pad_objects(pooled_masks(masks, feature_grid(cfg)), S) if use_masks else None
     cost = matching_cost(out["pos"], out["quat"], out["exist_logit"], pad_objects(gt.pos, S), pad_objects(gt.quat, S, 0.0),
                          pad_objects(gt.exists, S, False), cfg.position_unit, loss_cfg.quat_weight,
-                         out["attention"], pooled, loss_cfg.mask_match_weight if masks is not None else 0.0)
+                         out["attention"], pooled, loss_cfg.mask_match_weight)
     return assign(jax.lax.stop_gradient(cost))
 
 

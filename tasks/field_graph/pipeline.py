@@ -91,9 +91,7 @@ def encode(models: Models, params: dict, images: jax.Array) -> dict:
 def matched_slots(cfg: Config, enc_out: dict, objects, masks: jax.Array | None = None) -> jax.Array:
     """[B, S]: slot of each padded ground-truth column, per scene; `masks` [B, N, H, W] (the
     objects' masks in each encoded view) let training's matching weigh the attention too."""
-    if masks is None:
-        return jax.vmap(lambda o, g: enc_lib.match(o, g, cfg.encoder, cfg.encoder_loss))(enc_out, objects)
-    return jax.vmap(lambda o, g, m: enc_lib.match(o, g, cfg.encoder, cfg.encoder_loss, m))(enc_out, objects, masks)
+    return jax.vmap(lambda o, g, m: enc_lib.match(o, g, cfg.encoder, cfg.encoder_loss, m))(enc_out, objects, masks)  # None maps to None
 
 
 def view_masks(batch: data_lib.SceneBatch, view: jax.Array) -> jax.Array:

@@ -271,14 +271,13 @@ def run_seed(cfg: Config, seed: int) -> dict:
     cnn = fit_cnn(cfg, jnp.asarray(feats[0]["cnn"][tr]), f_c[tr], jnp.asarray((y[tr] - y_mu) / y_sd), key)
     preds["cnn"] = np.concatenate([np.asarray(cnn(jnp.asarray(feats[ci]["cnn"][te]), f_c[te])) * y_sd + y_mu for ci in (1, 2)])
     y_te = np.concatenate([y[te], y[te]])
+    preds["constant"] = np.full_like(y_te, y_mu)  # the training mean: what a branch without information predicts
     for b in preds:
         out[f"{b}_ood_mae"] = float(np.mean(np.abs(preds[b] - y_te)))
     out["ood_gap"] = out["image_ood_mae"] - out["state_ood_mae"]
     cams = np.repeat(np.array(TEST_CAMERAS), len(te))
-    out["constant_ood_mae"] = float(np.mean(np.abs(y_mu - y_te)))  # the training mean: what a branch without information predicts
-    out["_rows"] = [{"seed": seed, "episode": int(e), "camera": c, "target_m": t, "image_pred_m": a, "state_pred_m": b, "cnn_pred_m": k,
-                     "constant_pred_m": float(y_mu)}
-                    for e, c, t, a, b, k in zip(np.concatenate([te, te]), cams, y_te, preds["image"], preds["state"], preds["cnn"])]
+    out["_rows"] = [{"seed": seed, "episode": int(e), "camera": c, "target_m": t, **{f"{b}_pred_m": preds[b][i] for b in preds}}
+                    for i, (e, c, t) in enumerate(zip(np.concatenate([te, te]), cams, y_te))]
     return out
 
 
