@@ -1,6 +1,7 @@
 """mjxlab: massively parallel robot learning on JAX/MJX, ending on real robots."""
 
 import os as _os
+import sys as _sys
 from importlib import metadata as _metadata
 
 __version__ = "0.1.0"
@@ -30,4 +31,26 @@ def _plain_xla_kernels_on_cpu() -> None:
         _os.environ["XLA_FLAGS"] = f"{flags} --xla_cpu_experimental_ynn_fusion_type=".strip()
 
 
+def _constants_as_arguments() -> None:
+    """Pass the device arrays a program closes over to it as arguments instead of embedding them.
+
+    An env keeps its assets as attributes (the lane env's course textures, ~23 MB a course), so
+    every jitted program that steps it closes over them. JAX embeds such constants in the compiled
+    program by default: with 256 courses that was 6.1 GB of HLO, and the GPU compile of the PPO
+    sweep never finished inside a 10-minute call (2026-12-24). `jax_use_simplified_jaxpr_constants`
+    (JAX's coming default) hoists them as arguments. Set here unless the user set
+    JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS or MJXLAB_XLA_DEFAULTS=0.
+    """
+    name = "JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS"
+    if name in _os.environ or _os.environ.get("MJXLAB_XLA_DEFAULTS", "1") == "0":
+        return
+    _os.environ[name] = "1"  # read when jax is imported
+    if "jax" in _sys.modules:  # imported before mjxlab: its config has read the variable already
+        try:
+            _sys.modules["jax"].config.update(name.lower(), True)
+        except AttributeError:  # a jax without the option embeds constants, as before
+            pass
+
+
 _plain_xla_kernels_on_cpu()
+_constants_as_arguments()

@@ -26,3 +26,20 @@ def test_the_ynn_flag_is_added_once_and_never_over_the_users_choice(monkeypatch,
     mjxlab._plain_xla_kernels_on_cpu()
     mjxlab._plain_xla_kernels_on_cpu()  # idempotent
     assert os.environ.get("XLA_FLAGS") == after
+
+
+def test_a_closed_over_array_is_passed_to_the_program_not_embedded_in_it():
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    table = jnp.asarray(np.arange(250_000, dtype=np.float32))  # 1 MB, like an env's textures
+    lowered = jax.jit(lambda i: table[i] * 2.0).lower(3)
+    assert len(lowered.as_text()) < 100_000  # embedded, its 1 MB would be in the module's text
+    assert float(jax.jit(lambda i: table[i] * 2.0)(3)) == 6.0
+
+
+def test_the_users_choice_of_constant_handling_stays(monkeypatch):
+    monkeypatch.setenv("JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS", "0")
+    mjxlab._constants_as_arguments()
+    assert os.environ["JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS"] == "0"
