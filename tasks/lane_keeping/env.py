@@ -48,6 +48,10 @@ class LaneEnvConfig:
     track: str = "default"  # a track file, or the name of one shipped in tasks/lane_keeping/tracks/
     tracks: TrackSet = field(default_factory=TrackSet)  # a distribution of courses (courses.py); empty: `track` alone
     backend: str = "mjx"  # mjx | kinematic
+    # MJX constraint solver caps per physics step (MuJoCo's defaults). A batched solve runs until its
+    # slowest env converges, so on a GPU these caps bound the cost of each of the 20 substeps.
+    solver_iterations: int = 100
+    solver_ls_iterations: int = 50
     forward_speed_mm_s: float = 150.0
     control_period_ms: float = 100.0
     max_steps: int = rules.TRAIN_MAX_STEPS
@@ -108,7 +112,7 @@ class LaneKeepingEnv(PixelEnv):
         if len(self.step_caps) != self.num_courses:
             raise ValueError(f"max_steps gives {len(self.step_caps)} caps for {self.num_courses} courses")
         self.max_steps = max(self.step_caps)
-        self.robot = make_robot(cfg.backend, cfg.control_period_ms / 1000.0)
+        self.robot = make_robot(cfg.backend, cfg.control_period_ms / 1000.0, cfg.solver_iterations, cfg.solver_ls_iterations)
         self.consts = self.world.camera.constants(jnp) if self.num_courses == 1 else self.stack.constants(jnp)
         geo = self.stack.geometry  # one course: its lanes, as LaneWorld stacks them
         self.geometry = type(geo)(*(jnp.asarray(a) for a in (geo.corners, geo.centroids, geo.intersection, geo.num_boxes)))

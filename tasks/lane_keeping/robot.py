@@ -73,9 +73,12 @@ class KinematicRobot:
 class MJXRobot:
     """MuJoCo XLA physics: wheel servos, contacts and friction, `substeps` per control period."""
 
-    def __init__(self, control_dt: float = 0.1, timestep: float = 0.005):
+    def __init__(self, control_dt: float = 0.1, timestep: float = 0.005, iterations: int = 100, ls_iterations: int = 50):
+        if iterations < 1 or ls_iterations < 1:
+            raise ValueError(f"env.solver_iterations ({iterations}) and env.solver_ls_iterations ({ls_iterations}) must be >= 1")
         spec = mujoco.MjModel.from_xml_string(EYEBOT_XML)
         spec.opt.timestep = timestep
+        spec.opt.iterations, spec.opt.ls_iterations = iterations, ls_iterations
         self.mj_model = spec
         self.model = mjx.put_model(spec)
         self.substeps = max(1, int(round(control_dt / timestep)))
@@ -104,9 +107,9 @@ class MJXRobot:
         return data.qpos[0] * 1000.0, data.qpos[1] * 1000.0, yaw
 
 
-def make_robot(backend: str, control_dt: float = 0.1):
+def make_robot(backend: str, control_dt: float = 0.1, iterations: int = 100, ls_iterations: int = 50):
     if backend == "kinematic":
         return KinematicRobot(control_dt)
     if backend == "mjx":
-        return MJXRobot(control_dt)
+        return MJXRobot(control_dt, iterations=iterations, ls_iterations=ls_iterations)
     raise ValueError(f"env.backend must be 'mjx' or 'kinematic', got {backend!r}")
