@@ -197,8 +197,9 @@ def run_files(run, summary: dict) -> list[tuple[str, str]]:
             files.append((f"eval ({result.get('checkpoint', '')})", rel(result["eval_dir"]) + "/" + video))
     if not any(label.startswith("eval") for label, _ in files) and any(run.eval.glob("*")):
         files.append(("eval", "eval/"))
+    # numbered by the run's step counter, which phases (checkpoints/<phase>/<step>) share
     numbered = sorted((d for d in run.checkpoints.rglob("*") if d.is_dir() and d.name.isdigit() and d.parent.name != "best"),
-                      key=lambda d: (str(d.parent), int(d.name)))
+                      key=lambda d: (int(d.name), d.stat().st_mtime))
     if numbered:
         files.append(("checkpoint", f"{rel(numbered[-1])} (last)"))
     best = sorted((d for d in run.checkpoints.rglob("best/*") if d.is_dir() and d.name.isdigit()), key=lambda d: int(d.name))

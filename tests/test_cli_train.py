@@ -210,3 +210,16 @@ def test_mjx_without_warp_prints_nothing_through_the_cli():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout == "warp installed: False\n"  # MJX did try warp, and said nothing
+
+
+def test_the_last_checkpoint_listed_is_the_newest_step_across_phases(tmp_path):
+    """Phases keep checkpoints/<phase>/<step> on one step counter; the report names the newest
+    (it once named the alphabetically last phase's: e2e_warmup/1750 after e2e_refine/17120)."""
+    from types import SimpleNamespace
+
+    from mjxlab.cli import run_files
+
+    for phase, step in (("e2e_joint", 14000), ("e2e_refine", 17120), ("e2e_warmup", 1750), ("best", 99999)):
+        (tmp_path / "checkpoints" / phase / str(step)).mkdir(parents=True)
+    run = SimpleNamespace(path=tmp_path, checkpoints=tmp_path / "checkpoints", eval=tmp_path / "eval")
+    assert dict(run_files(run, {}))["checkpoint"] == "checkpoints/e2e_refine/17120 (last)"

@@ -232,7 +232,8 @@ def train(cfg: Config, run: RunDir, resume: bool = False) -> dict:
             summary["final_eval"] = {f"{schedule}/{k}": v for k, v in results[last].items()} | summary.get("final_eval", {})
         if stopped:
             summary["stopped_at_time_limit_s"] = cfg.train.time_limit_s
-            print(f"time limit of {cfg.train.time_limit_s:.0f} s reached; `mjxlab train --resume {run.path}` continues")
+            print(f"time limit of {cfg.train.time_limit_s:.0f} s reached (train.time_limit_s counts every phase, resumed ones too): "
+                  f"raise it in {run.path / 'config.yaml'} (0: none), then `mjxlab train --resume {run.path}` continues")
             break
         base += schedule_steps(cfg, schedule)
     plot_phases(run)
