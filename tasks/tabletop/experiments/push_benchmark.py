@@ -287,22 +287,20 @@ def run(cfg: Config, out_dir: Path) -> dict:
     with _Trace() as trace:
         per_seed = [run_seed(cfg, s) for s in cfg.seeds]
     rows = [r for s in per_seed for r in s.pop("_rows")]
-    err_img = np.array([abs(r["image_pred_m"] - r["target_m"]) for r in rows])
-    err_state = np.array([abs(r["state_pred_m"] - r["target_m"]) for r in rows])
-    err_cnn = np.array([abs(r["cnn_pred_m"] - r["target_m"]) for r in rows])
-    cert = certify(err_img - err_state, float(err_img.mean()), float(err_state.mean()), [s["ood_gap"] for s in per_seed],
-                   cfg.bootstrap, cfg.rho_min)
-    cert_cnn = certify(err_cnn - err_state, float(err_cnn.mean()), float(err_state.mean()),
-                       [s["cnn_ood_mae"] - s["state_ood_mae"] for s in per_seed], cfg.bootstrap, cfg.rho_min)
-    # the same rule against the training mean: does the state branch carry information out of view at all?
-    err_const = np.array([abs(r["constant_pred_m"] - r["target_m"]) for r in rows])
-    cert_const = certify(err_const - err_state, float(err_const.mean()), float(err_state.mean()),
-                         [s["constant_ood_mae"] - s["state_ood_mae"] for s in per_seed], cfg.bootstrap, cfg.rho_min)
+    err = {b: np.array([abs(r[f"{b}_pred_m"] - r["target_m"]) for r in rows]) for b in ("image", "state", "cnn", "constant")}
+
+    def state_beats(branch: str) -> dict:  # the certification rule, the state branch against `branch`
+        return certify(err[branch] - err["state"], float(err[branch].mean()), float(err["state"].mean()),
+                       [s[f"{branch}_ood_mae"] - s["state_ood_mae"] for s in per_seed], cfg.bootstrap, cfg.rho_min)
+
+    # the headline: the image probe; beside it the CNN, and the training mean (does the state branch
+    # carry information out of view at all?)
+    cert, cert_cnn, cert_const = (state_beats(b) for b in ("image", "cnn", "constant"))
     metrics = {"avg_image_val_mse": float(np.mean([s["image_val_mse"] for s in per_seed])),
                "avg_state_val_mse": float(np.mean([s["state_val_mse"] for s in per_seed])),
-               "ood_image_mae": float(err_img.mean()), "ood_state_mae": float(err_state.mean()), "ood_cnn_mae": float(err_cnn.mean()),
+               "ood_image_mae": float(err["image"].mean()), "ood_state_mae": float(err["state"].mean()), "ood_cnn_mae": float(err["cnn"].mean()),
                "ood_mae_reduction": cert["rho"], **cert, "verdict": "certified" if cert["certified"] else "not certified",
-               "ood_constant_mae": float(err_const.mean()), "cnn_vs_state": cert_cnn, "constant_vs_state": cert_const,
+               "ood_constant_mae": float(err["constant"].mean()), "cnn_vs_state": cert_cnn, "constant_vs_state": cert_const,
                "seed_reported_reduction": 0.463, "shuffled_states": cfg.shuffle_states,
                "n_ood_pairs": len(rows), "backend": jax.default_backend(), "wall_clock_s": time.time() - t0}
     write_json(out_dir / "metrics.json", metrics)
