@@ -86,9 +86,10 @@ lane-competence)
   fi
   ;;
 tabletop)
-  # the 36x36x6 table took 3.7 s a run on an H200 (2026-12-24): the 256x256x6 one (50x the pushes) gets one timed run
+  # the 36x36x6 table took 3.7 s a run on an H200 (2026-12-24): the 256x256x6 one (50x the pushes) gets one timed run;
+  # 4096 labelled scenes in one batch asked for 82 GiB (H100, 2026-12-24), so the scenes go 1024 a batch
   timeout ${TABLE_S:-150} python3 benchmarks/tabletop/likelihood_table.py --grids ${GRIDS:-36 256} --repeats ${REPEATS:-1} --profile 36 --cpu-sims 4000 2>&1 | log
-  timeout ${SCENE_S:-150} python3 benchmarks/tabletop/scene_throughput.py --batch 4096 --profile 2>&1 | log
+  timeout ${SCENE_S:-150} python3 benchmarks/tabletop/scene_throughput.py --batch ${SCENE_BATCH:-1024} --profile 2>&1 | log
   ;;
 act)
   # ours (Flax) vs LeRobot ACT 0.6.1 at the seed's sizes, same demos, each side in its own process

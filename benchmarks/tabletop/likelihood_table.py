@@ -80,17 +80,17 @@ def main(argv=None):
     a = ap.parse_args(argv)
     cfg = material_grid.Config().push
     out = {"push_config": cfg.__dict__}
-    for n in a.grids:  # each figure saved as soon as it is measured: a cut run keeps what it had
-        out[f"mjx_{n}x{n}x6"] = mjx_table(cfg, n, a.repeats, n in a.profile)
-        save("tabletop_likelihood_table", out)
+    # the CPU peer first (a few seconds): a grid cut by its time limit still has its ratio
     cpu = cpu_rollout(cfg, a.cpu_sims)
     out["cpu_rollout"] = cpu
     per_sim_cpu = cpu["run_s"] / cpu["sims"]
-    for n in a.grids:
-        r = out[f"mjx_{n}x{n}x6"]
+    save("tabletop_likelihood_table", out)
+    for n in a.grids:  # each figure saved as soon as it is measured: a cut run keeps what it had
+        r = mjx_table(cfg, n, a.repeats, n in a.profile)
         r["cpu_rollout_estimate_s"] = per_sim_cpu * r["sims"]
         r["speedup_vs_cpu"] = r["cpu_rollout_estimate_s"] / r["run_s"]
-    save("tabletop_likelihood_table", out)
+        out[f"mjx_{n}x{n}x6"] = r
+        save("tabletop_likelihood_table", out)
 
 
 if __name__ == "__main__":
