@@ -328,3 +328,32 @@ def test_several_unrolls_per_update_follow_one_another_with_one_policy_and_learn
     assert float(learned["train/reward_mean"]) > float(first["train/reward_mean"]) + 0.1
     with pytest.raises(ValueError, match="unrolls_per_update"):
         ppo.make_train(replace(cfg, unrolls_per_update=0), _ToyEnv(64), Net())
+
+
+class _CameraToyEnv(_ToyEnv):
+    """The toy with 8-bit camera observations: the target mapped to [0, 1] and rounded to k/255 as
+    the lane camera rounds its pixels."""
+
+    def _obs(self, target):
+        return jnp.round(jnp.clip((super()._obs(target) + 1.0) / 2.0, 0.0, 1.0) * 255.0) * (1.0 / 255.0)
+
+
+def test_8_bit_observations_kept_as_uint8_train_exactly_as_float32():
+    """`ppo.rollout_obs=uint8_levels` keeps a quarter of the rollout's bytes and changes nothing for a
+    camera's k/255 observations: the same parameters to the bit; for other floats it reports the change."""
+    base = ppo.PPOConfig(num_envs=16, unroll_length=4, num_minibatches=2, total_env_steps=16 * 4 * 4, updates_per_chunk=2)
+    runs = {}
+    for how in ppo.ROLLOUT_OBS:
+        fns = ppo.make_train(replace(base, rollout_obs=how), _CameraToyEnv(16), Net())
+        runs[how] = jax.jit(fns.update_chunk)(fns.init(jax.random.PRNGKey(2)))
+    (as_float, float_metrics), (as_uint8, uint8_metrics) = runs["float32"], runs["uint8_levels"]
+    for a, b in zip(jax.tree.leaves(as_float.params), jax.tree.leaves(as_uint8.params)):
+        np.testing.assert_array_equal(a, b)
+    assert float(uint8_metrics["ppo/obs_storage_error"]) == 0.0 == float(float_metrics["ppo/obs_storage_error"])
+    assert ppo.store_obs(jnp.zeros((16, 1, 2, 2)), "uint8_levels").dtype == jnp.uint8
+
+    fns = ppo.make_train(replace(base, rollout_obs="uint8_levels"), _ToyEnv(16), Net())  # raw floats in [-0.8, 0.8]
+    _, metrics = jax.jit(fns.update)(fns.init(jax.random.PRNGKey(2)))
+    assert float(metrics["ppo/obs_storage_error"]) > 0.1  # the negative targets were clipped to 0: the metric says so
+    with pytest.raises(ValueError, match="rollout_obs"):
+        ppo.make_train(replace(base, rollout_obs="uint16"), _ToyEnv(16), Net())

@@ -122,6 +122,10 @@ class PPOConfig:
     normalize_observations: bool = False  # running mean/std over all pixels, folded into the exported graph
     normalize_rewards: bool = False  # divide rewards by the running std of the discounted return
     reward_scale: float = 1.0
+    # how the rollout keeps observations until the update: "float32", or "uint8_levels" for envs whose
+    # observations are 8-bit levels k/255 in [0, 1] (camera images): kept as k, a quarter of the
+    # memory, and the network gets the same floats back (`ppo/obs_storage_error` is 0; it says when not)
+    rollout_obs: str = "float32"
 
     # Exploration schedule on training progress p in [0, 1] (fraction of total_env_steps). The seed
     # counts "episodes" with a counter that advances once per PPO update (<= 512 steps): its 800
@@ -210,6 +214,25 @@ class Transition(NamedTuple):
     done: jax.Array
     truncation: jax.Array  # the episode was cut by a time limit, not ended by the task (brax's `info["truncation"]`)
     episode: dict  # per-step episode metrics, counted where done
+    obs_storage_error: jax.Array  # per env, max |stored - observed| of its observation (0 when kept as float32)
+
+
+ROLLOUT_OBS = ("float32", "uint8_levels")
+
+
+def store_obs(obs: jax.Array, how: str) -> jax.Array:
+    """Observations as the rollout keeps them (`PPOConfig.rollout_obs`)."""
+    return jnp.round(jnp.clip(obs, 0.0, 1.0) * 255.0).astype(jnp.uint8) if how == "uint8_levels" else obs
+
+
+def load_obs(stored: jax.Array) -> jax.Array:
+    """The float32 observations back from `store_obs` (k * (1/255), as an 8-bit camera computes them)."""
+    return stored.astype(jnp.float32) * (1.0 / 255.0) if stored.dtype == jnp.uint8 else stored
+
+
+def storage_error(stored: jax.Array, obs: jax.Array) -> jax.Array:
+    """Per env [B]: the largest change `store_obs` made to its observation."""
+    return jnp.max(jnp.abs(load_obs(stored) - obs).reshape(obs.shape[0], -1), axis=1)
 
 
 def normalize_obs(obs: jax.Array, stats: RunningStats, enabled: bool) -> jax.Array:
@@ -315,6 +338,8 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
         )
     if cfg.entropy_estimate not in ENTROPY_ESTIMATES:
         raise ConfigError(f"ppo.entropy_estimate = {cfg.entropy_estimate!r}; valid: {', '.join(ENTROPY_ESTIMATES)}")
+    if cfg.rollout_obs not in ROLLOUT_OBS:
+        raise ConfigError(f"ppo.rollout_obs = {cfg.rollout_obs!r}; valid: {', '.join(ROLLOUT_OBS)}")
     if cfg.minibatch_split not in MINIBATCH_SPLITS:
         raise ConfigError(f"ppo.minibatch_split = {cfg.minibatch_split!r}; valid: {', '.join(MINIBATCH_SPLITS)}")
     if cfg.minibatch_split == "per_env" and cfg.unroll_length % cfg.num_minibatches:
@@ -374,8 +399,9 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
             if TRAIN_PROGRESS in env_state.info:  # the curriculum channel (module docstring)
                 env_state = env_state.replace(info={**env_state.info, TRAIN_PROGRESS: progress.astype(env_state.info[TRAIN_PROGRESS].dtype)})
             next_state = env.step(env_state, squashed)
+            stored = store_obs(env_state.obs, cfg.rollout_obs)
             transition = Transition(
-                obs=env_state.obs,
+                obs=stored,
                 u=u,
                 log_prob=log_prob,
                 value=value,
@@ -383,6 +409,8 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
                 done=next_state.done,
                 truncation=next_state.info.get("truncation", jnp.zeros_like(next_state.done)).astype(next_state.done.dtype),
                 episode=dict(next_state.metrics),
+                obs_storage_error=(storage_error(stored, env_state.obs) if cfg.rollout_obs != "float32"
+                                   else jnp.zeros_like(next_state.reward)),
             )
             return (next_state, rng), transition
 
@@ -407,7 +435,7 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
     # --- loss on one minibatch
     def loss_fn(params, obs_stats, batch, rng):
         obs, u, old_log_prob, old_value, adv, ret = batch
-        mu, log_std, value = head.distribution(params, obs_stats, obs)
+        mu, log_std, value = head.distribution(params, obs_stats, load_obs(obs))
         log_prob = squashed_log_prob(u, mu, log_std)
         ratio = jnp.exp(log_prob - old_log_prob)
         policy_loss = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
@@ -462,7 +490,7 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
         adv, ret = generalized_advantages(reward, traj.value, traj.done, last_value, cfg.gamma, cfg.gae_lambda, traj.truncation)
         if cfg.normalize_advantages:
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        obs_stats = state.obs_stats.update(traj.obs) if cfg.normalize_observations else state.obs_stats
+        obs_stats = state.obs_stats.update(load_obs(traj.obs)) if cfg.normalize_observations else state.obs_stats
         data = (traj.obs, traj.u, traj.log_prob, traj.value, adv, ret)  # [T, num_envs, ...]
         if cfg.inject_nan_at_update >= 0:
             poison = jnp.where(state.update == cfg.inject_nan_at_update, jnp.nan, 1.0)
@@ -500,9 +528,10 @@ def make_train(cfg: PPOConfig, env: Any, network: nn.Module) -> PPO:
             **{f"ppo/{k}": v for k, v in stats.items()},
             "ppo/epochs": epochs_run,
             "ppo/std": (jnp.exp(params["params"]["log_std"]) if "log_std" in params["params"]
-                        else jnp.exp(head.distribution(params, obs_stats, traj.obs[0])[1])).mean(),
+                        else jnp.exp(head.distribution(params, obs_stats, load_obs(traj.obs[0]))[1])).mean(),
             "ppo/train_progress": progress_of(next_update),
             "train/reward_mean": traj.reward.mean(),
+            "ppo/obs_storage_error": traj.obs_storage_error.max(),
             "train/episodes": finished,
             **episode,
         }

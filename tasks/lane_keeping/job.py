@@ -46,7 +46,8 @@ class Config:
     task: str = "lane_keeping"
     env: LaneEnvConfig = field(default_factory=LaneEnvConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
-    ppo: ppo_lib.PPOConfig = field(default_factory=ppo_lib.PPOConfig)
+    # the camera's pixels are 8-bit levels: the rollout keeps them as uint8 (a quarter of its memory)
+    ppo: ppo_lib.PPOConfig = field(default_factory=lambda: ppo_lib.PPOConfig(rollout_obs="uint8_levels"))
     # keeps checkpoints/best, the checkpoint of the best periodic evaluation (`--checkpoint best`)
     loop: loop_lib.LoopConfig = field(default_factory=lambda: loop_lib.LoopConfig(best_metric="eval/progress_median"))
     eval: eval_lib.EvalConfig = field(default_factory=eval_lib.EvalConfig)
