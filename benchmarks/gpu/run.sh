@@ -88,8 +88,10 @@ lane-competence)
 tabletop)
   # the 36x36x6 table took 3.7 s a run on an H200 (2026-12-24): the 256x256x6 one (50x the pushes) gets one timed run;
   # 4096 labelled scenes in one batch asked for 82 GiB (H100, 2026-12-24), so the scenes go 1024 a batch
-  timeout ${TABLE_S:-150} python3 benchmarks/tabletop/likelihood_table.py --grids ${GRIDS:-36 256} --repeats ${REPEATS:-1} --profile 36 --cpu-sims 4000 2>&1 | log
-  timeout ${SCENE_S:-150} python3 benchmarks/tabletop/scene_throughput.py --batch ${SCENE_BATCH:-1024} --profile 2>&1 | log
+  # SOLVERS: MJX solver caps, MuJoCo's 100/50 first (8/8 keeps the table within 0.07 of a cell's sigma on the CPU)
+  timeout ${TABLE_S:-200} python3 benchmarks/tabletop/likelihood_table.py --grids ${GRIDS:-36 256} --repeats ${REPEATS:-1} --profile ${TABLE_PROFILE:-} \
+    --cpu-sims 4000 --solvers ${SOLVERS:-100/50 8/8} 2>&1 | log
+  timeout ${SCENE_S:-250} python3 benchmarks/tabletop/scene_throughput.py --batch ${SCENE_BATCH:-1024} --profile --solvers ${SOLVERS:-100/50 8/8} 2>&1 | log
   ;;
 act)
   # ours (Flax) vs LeRobot ACT 0.6.1 at the seed's sizes, same demos, each side in its own process

@@ -1,7 +1,12 @@
 """Experiment B's MJX likelihood table: 36x36 grid x 6 forces and 256x256 x 6, timed after
 compilation, and the same simulations with CPU MuJoCo (`mujoco.rollout`, all cores) for the ratio.
 
-    python benchmarks/tabletop/likelihood_table.py [--cpu-sims 2000] [--grids 36 256] [--repeats 3] [--profile 36]
+    python benchmarks/tabletop/likelihood_table.py [--cpu-sims 2000] [--grids 36 256] [--repeats 3] [--profile 36] [--solvers 100/50 8/8]
+
+`--solvers` caps the MJX constraint solver (iterations/line-search iterations; MuJoCo's 100/50 first):
+on a GPU each batched step is the solver's loops, and 8/8 keeps the table within 0.07 of each
+cell's likelihood sigma (benchmarks/results/tabletop_solver_caps_cpu.json). The CPU peer keeps
+MuJoCo's defaults.
 
 Goal (issue 4): 36x36x6 in <= 1 s of device time, 256x256x6 in <= 10 s, on one H100.
 """
@@ -9,6 +14,7 @@ Goal (issue 4): 36x36x6 in <= 1 s of device time, 256x256x6 in <= 10 s, on one H
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -77,6 +83,7 @@ def main(argv=None):
     ap.add_argument("--cpu-sims", type=int, default=2000)
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per grid after its compile (the best is kept)")
     ap.add_argument("--profile", type=int, nargs="*", default=[], help="grid sizes whose run is also traced (jax.profiler)")
+    ap.add_argument("--solvers", nargs="+", default=["100/50"], help="iterations/ls_iterations caps of the MJX solver")
     a = ap.parse_args(argv)
     cfg = material_grid.Config().push
     out = {"push_config": cfg.__dict__}
@@ -85,12 +92,16 @@ def main(argv=None):
     out["cpu_rollout"] = cpu
     per_sim_cpu = cpu["run_s"] / cpu["sims"]
     save("tabletop_likelihood_table", out)
-    for n in a.grids:  # each figure saved as soon as it is measured: a cut run keeps what it had
-        r = mjx_table(cfg, n, a.repeats, n in a.profile)
-        r["cpu_rollout_estimate_s"] = per_sim_cpu * r["sims"]
-        r["speedup_vs_cpu"] = r["cpu_rollout_estimate_s"] / r["run_s"]
-        out[f"mjx_{n}x{n}x6"] = r
-        save("tabletop_likelihood_table", out)
+    for solver in a.solvers:
+        iterations, ls_iterations = (int(v) for v in solver.split("/"))
+        capped = dataclasses.replace(cfg, solver_iterations=iterations, solver_ls_iterations=ls_iterations)
+        suffix = "" if solver == "100/50" else f"_solver_{iterations}_{ls_iterations}"
+        for n in a.grids:  # each figure saved as soon as it is measured: a cut run keeps what it had
+            r = {"solver": solver, **mjx_table(capped, n, a.repeats, n in a.profile)}
+            r["cpu_rollout_estimate_s"] = per_sim_cpu * r["sims"]
+            r["speedup_vs_cpu"] = r["cpu_rollout_estimate_s"] / r["run_s"]
+            out[f"mjx_{n}x{n}x6{suffix}"] = r
+            save("tabletop_likelihood_table", out)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,10 @@
 """Labelled tabletop scenes per second: sample + MJX settle + contacts/support + three 128x128
 RGB-D-segmentation cameras (the analytic ray-cast renderer), batched under one jit.
 
-    python benchmarks/tabletop/scene_throughput.py [--batch 4096] [--size 128] [--settle 60] [--profile]
+    python benchmarks/tabletop/scene_throughput.py [--batch 4096] [--size 128] [--settle 60] [--profile] [--solvers 100/50 8/8]
+
+`--solvers`: MJX solver caps (iterations/line-search iterations) of the settle steps, one row each;
+8/8 and 4/4 settle to the same positions and support relation (benchmarks/results/tabletop_solver_caps_cpu.json).
 
 Goal (issue 4): >= 10,000 labelled scenes/s on one H100.
 """
@@ -28,20 +31,24 @@ def main(argv=None):
     ap.add_argument("--settle", type=int, default=60)
     ap.add_argument("--max-objects", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--profile", action="store_true", help="trace one more batch (jax.profiler): where its time goes")
+    ap.add_argument("--profile", action="store_true", help="trace one more batch of the last solver (jax.profiler): where its time goes")
+    ap.add_argument("--solvers", nargs="+", default=["100/50"], help="iterations/ls_iterations caps of the settle's MJX solver")
     a = ap.parse_args(argv)
-    cfg = scenes.SceneConfig(max_objects=a.max_objects, settle_steps=a.settle)
-    label = jax.jit(jax.vmap(scenes.make_labeller(cfg, a.size, a.size)))
-    keys = jax.random.split(jax.random.PRNGKey(0), a.batch)
-    t0 = time.perf_counter(); jax.block_until_ready(label(keys)); compile_s = time.perf_counter() - t0
-    times = []
-    for r in range(a.repeats):
-        keys = jax.random.split(jax.random.PRNGKey(r + 1), a.batch)
-        t0 = time.perf_counter(); jax.block_until_ready(label(keys)); times.append(time.perf_counter() - t0)
-    best = min(times)
     figures = {"batch": a.batch, "image_size": a.size, "cameras": 3, "settle_steps": a.settle, "max_objects": a.max_objects,
-               "compile_s": compile_s, "batch_s": best, "scenes_per_s": a.batch / best, "goal_scenes_per_s": 10000}
-    save("tabletop_scene_throughput", figures)
+               "goal_scenes_per_s": 10000, "rows": []}
+    for solver in a.solvers:
+        iterations, ls_iterations = (int(v) for v in solver.split("/"))
+        cfg = scenes.SceneConfig(max_objects=a.max_objects, settle_steps=a.settle, solver_iterations=iterations, solver_ls_iterations=ls_iterations)
+        label = jax.jit(jax.vmap(scenes.make_labeller(cfg, a.size, a.size)))
+        keys = jax.random.split(jax.random.PRNGKey(0), a.batch)
+        t0 = time.perf_counter(); jax.block_until_ready(label(keys)); compile_s = time.perf_counter() - t0
+        times = []
+        for r in range(a.repeats):
+            keys = jax.random.split(jax.random.PRNGKey(r + 1), a.batch)
+            t0 = time.perf_counter(); jax.block_until_ready(label(keys)); times.append(time.perf_counter() - t0)
+        best = min(times)
+        figures["rows"].append({"solver": solver, "compile_s": compile_s, "batch_s": best, "scenes_per_s": a.batch / best})
+        save("tabletop_scene_throughput", figures)  # after every solver: a cut run keeps what it measured
     if a.profile:
         keys = jax.random.split(jax.random.PRNGKey(a.repeats + 1), a.batch)
         save("tabletop_scene_throughput", {**figures, "profile": profile(lambda: jax.block_until_ready(label(keys)))})

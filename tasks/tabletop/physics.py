@@ -11,13 +11,24 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import numbers
 
 import jax
 import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
+from mjxlab.errors import ConfigError
+
 G = 9.81
+
+
+def check_solver_caps(owner: str, iterations: int, ls_iterations: int) -> None:
+    """MuJoCo's constraint solver needs at least one iteration and one line-search step."""
+    for name, value in (("solver_iterations", iterations), ("solver_ls_iterations", ls_iterations)):
+        if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < 1:
+            raise ConfigError(f"{owner}.{name} = {value!r}: must be an integer >= 1 (MuJoCo's defaults: "
+                              "solver_iterations=100, solver_ls_iterations=50)")
 
 
 # ----------------------------------------------------------------------------- push world
@@ -30,12 +41,20 @@ class PushConfig:
     horizon: float = 1.0  # simulated time; long enough for every push to come to rest
     n_traj: int = 26  # trajectory samples returned (for plots), evenly spaced in time
     chunk: int = 0  # >0: evaluate in fixed-size chunks (one compilation for any batch size)
+    # MJX constraint solver caps (MuJoCo's opt.iterations / opt.ls_iterations; defaults unchanged).
+    # Why: on a GPU the solver's while loops dominate each step (latency-bound); a sliding cube
+    # converges in a few iterations (benchmarks/tabletop/solver_caps.py measures the deviation)
+    solver_iterations: int = 100
+    solver_ls_iterations: int = 50
+
+    def __post_init__(self) -> None:
+        check_solver_caps("PushConfig", self.solver_iterations, self.solver_ls_iterations)
 
 
 def _push_xml(cfg: PushConfig) -> str:
     h = cfg.side / 2
     return f"""<mujoco model="push">
-  <option timestep="{cfg.timestep}" cone="pyramidal"/>
+  <option timestep="{cfg.timestep}" cone="pyramidal" iterations="{cfg.solver_iterations}" ls_iterations="{cfg.solver_ls_iterations}"/>
   <worldbody>
     <geom name="table" type="plane" size="0 0 1" friction="0 0 0"/>
     <body name="cube" pos="0 0 {h}"><freejoint/>

@@ -29,6 +29,7 @@ from mujoco import mjx
 
 from mjxlab.tasks.tabletop import materials as mat_lib
 from mjxlab.tasks.tabletop import mjx_fixes
+from mjxlab.tasks.tabletop.physics import check_solver_caps
 from mjxlab.tasks.tabletop import render as render_lib
 from mjxlab.tasks.tabletop import sdf as sdf_lib
 
@@ -51,6 +52,13 @@ class SceneConfig:
     timestep: float = 0.004
     settle_steps: int = 60
     contact_tol: float = 1e-3  # a contact counts when penetration > -tol and normal force > 0
+    # MJX constraint solver caps (opt.iterations / opt.ls_iterations; MuJoCo's defaults): the
+    # settle steps are bound by the solver's loops (benchmarks/tabletop/solver_caps.py)
+    solver_iterations: int = 100
+    solver_ls_iterations: int = 50
+
+    def __post_init__(self) -> None:
+        check_solver_caps("SceneConfig", self.solver_iterations, self.solver_ls_iterations)
 
 
 @flax.struct.dataclass
@@ -191,7 +199,7 @@ def scene_xml(cfg: SceneConfig) -> str:
             for t, nm, sz in ((0, "box", "0.03 0.03 0.03"), (1, "sphere", "0.03"), (2, "cylinder", "0.03 0.03")))
         bodies.append(f'<body name="o{k}" pos="{2 + 0.3 * k} 2 0.1"><freejoint/>{geoms}</body>')
     return f"""<mujoco model="tabletop">
-  <option timestep="{cfg.timestep}" cone="elliptic"/>
+  <option timestep="{cfg.timestep}" cone="elliptic" iterations="{cfg.solver_iterations}" ls_iterations="{cfg.solver_ls_iterations}"/>
   <custom><numeric name="max_contact_points" data="{8 * cfg.max_objects}"/>
           <numeric name="max_geom_pairs" data="{2 * cfg.max_objects}"/></custom>
   <worldbody><geom name="table" type="plane" size="0 0 1" contype="7" conaffinity="7" friction="0.01 0.005 0.0001"/>

@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 
 from mjxlab import config
+from mjxlab.errors import ConfigError
+from mjxlab.tasks.tabletop import physics
 from mjxlab.tasks.tabletop.experiments import grasp, material_grid, push_benchmark, push_pair
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -24,6 +26,27 @@ def test_push_pair_coulomb_matches_mjx(tmp_path):
     assert m["frictionless_max_rel_err_foam"] > m["coulomb_max_rel_err_foam"]
     for f in ("force_sweep.csv", "force_sweep.png", "push_pair.json"):
         assert (tmp_path / f).is_file()
+
+
+def test_capped_push_solver_reaches_the_model_and_still_slides_as_coulomb():
+    """PushConfig.solver_iterations / solver_ls_iterations land in the MJX model's opt, and a push
+    with the solver capped at 8/8 (benchmarks/tabletop/solver_caps.py) still slides as Coulomb
+    says within experiment A's own tolerance max(2 mm, 5%); a push below mu m g stays put. One
+    compile: 3 pushes, 100 steps. A cap below 1 is refused, naming the field."""
+    cfg = physics.PushConfig(timestep=0.004, push_time=0.1, horizon=0.4, solver_iterations=8, solver_ls_iterations=8)
+    mx = physics.push_model(cfg)
+    assert (mx.opt.iterations, mx.opt.ls_iterations) == (8, 8)
+    assert (physics.push_model(physics.PushConfig()).opt.iterations, physics.PushConfig().solver_ls_iterations) == (100, 50)
+    mass, mu, force = np.array([0.5, 1.0, 1.0]), np.array([0.3, 0.5, 0.5]), np.array([4.0, 8.0, 2.0])  # 68 mm, 25 mm, stuck
+    disp, _ = physics.push_batch(cfg, mass, mu, force)
+    truth = np.asarray(physics.coulomb_displacement(mass, mu, force, cfg.push_time))
+    assert truth[0] > 0.05 and truth[2] == 0.0
+    err = np.abs(np.asarray(disp) - truth)  # 8/8 gives 100/50's 68.76/25.37/0.14 mm; 2/2 fails (78.2/13.6/-5.4 mm)
+    assert np.all(err <= np.maximum(0.002, 0.05 * truth)), (np.asarray(disp), truth)
+    with pytest.raises(ConfigError, match="solver_ls_iterations"):
+        physics.PushConfig(solver_ls_iterations=0)
+    with pytest.raises(ConfigError, match="PushConfig.solver_iterations = 0"):
+        config.build(material_grid.Config, {}, ["push.solver_iterations=0"])
 
 
 def test_material_grid_mass_error_bound(tmp_path):

@@ -16,6 +16,14 @@ def labelled():
     return jax.device_get(label(jax.random.split(jax.random.PRNGKey(0), B)))
 
 
+def test_scene_solver_caps_reach_the_model_and_bad_caps_are_refused():
+    m0, mx = scenes.scene_model(scenes.SceneConfig(max_objects=2, solver_iterations=8, solver_ls_iterations=4))
+    assert (m0.opt.iterations, m0.opt.ls_iterations, mx.opt.iterations, mx.opt.ls_iterations) == (8, 4, 8, 4)
+    assert scenes.scene_model(CFG)[0].opt.iterations == 100  # MuJoCo's default unless asked
+    with pytest.raises(ValueError, match="SceneConfig.solver_iterations"):
+        scenes.SceneConfig(solver_iterations=0)
+
+
 def test_contacts_reproduce_the_support_relation(labelled):
     obj, lab, views, cams = labelled
     assert (np.asarray(obj.support) >= 0).any(), "the batch should contain at least one stack"
