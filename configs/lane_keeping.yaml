@@ -3,6 +3,11 @@
 task: lane_keeping
 env:
   backend: mjx
+  # MJX solver capped at 8 iterations / 8 line-search steps: the robot drives as at MuJoCo's 100/50
+  # (benchmarks/results/lane_mjx_solver_caps_cpu.json) and the env runs 3.26x faster on an H100
+  # (benchmarks/results/lane_env_solver_caps_gpu_h100.json)
+  solver_iterations: 8
+  solver_ls_iterations: 8
   spawn_jitter_mm: 30.0
   spawn_jitter_deg: 8.0
   randomization:

@@ -72,7 +72,8 @@ playground)
   ;;
 lane-competence)
   # SEEDS seeds of the full config vmapped in one program, under a wall-clock limit; LANE_ITEMS: more overrides
-  # (env.tracks.generate.count=256: train on generated courses, issue "drive any track"); eval on carolo_alt and,
+  # (env.tracks.generate.count=64: train on generated courses, issue "drive any track"; 256 courses' textures are 6 GB
+  # of float32 and their 4,096-env sweep compiled for ~5 min on an H100, 2026-12-24); eval on carolo_alt and,
   # with EVAL_GENERATE (e.g. 1000-1031), on those held-out generated courses
   # TRAIN_S counts from the loop's start (compiles included); +100 s for the final evals and plots, 2 x EVAL_S after
   timeout -s INT $(( ${TRAIN_S:-340} + 100 )) mjxlab sweep configs/lane_keeping.yaml ppo.num_envs=${SWEEP_ENVS:-2048} \
