@@ -338,9 +338,10 @@ class _CameraToyEnv(_ToyEnv):
         return jnp.round(jnp.clip((super()._obs(target) + 1.0) / 2.0, 0.0, 1.0) * 255.0) * (1.0 / 255.0)
 
 
-def test_8_bit_observations_kept_as_uint8_train_exactly_as_float32():
-    """`ppo.rollout_obs=uint8_levels` keeps a quarter of the rollout's bytes and changes nothing for a
-    camera's k/255 observations: the same parameters to the bit; for other floats it reports the change."""
+def test_8_bit_observations_kept_as_uint8_reach_the_network_unchanged():
+    """`ppo.rollout_obs=uint8_levels` keeps a quarter of the rollout's bytes and hands the network a
+    camera's k/255 observations back unchanged (on this net: the same parameters to the bit; a larger
+    net's update may be fused differently by XLA, docs/performance.md); other floats are reported."""
     base = ppo.PPOConfig(num_envs=16, unroll_length=4, num_minibatches=2, total_env_steps=16 * 4 * 4, updates_per_chunk=2)
     runs = {}
     for how in ppo.ROLLOUT_OBS:
