@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 
 import jax
-import yaml
 
 from mjxlab import config as config_lib
 from mjxlab.run import provenance
@@ -44,15 +43,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rollout-obs", nargs="+", default=["float32", "uint8_levels"])
     ap.add_argument("--out", type=Path, help="default: benchmarks/results/lane_ppo_memory_<backend>.json")
     args = ap.parse_args(argv)
-    values = yaml.safe_load(args.config.read_text())
-    values.pop("task", None)
     device = provenance.cpu_device() if jax.default_backend() == "cpu" else provenance.jax_device()
     record = {**provenance.record_header(sys.argv if argv is None else ["benchmarks/lane/ppo_memory.py", *argv], REPO, device),
               "benchmark": "lane_ppo_memory", "jax": jax.__version__, "config": str(args.config), "overrides": args.overrides, "results": []}
     out = args.out or provenance.results_dir(REPO / "benchmarks" / "results") / f"lane_ppo_memory_{jax.default_backend()}.json"
     for how in args.rollout_obs:
         for envs in args.envs:
-            cfg = config_lib.build(job.Config, values, [*args.overrides, f"ppo.num_envs={envs}", f"ppo.rollout_obs={how}"])
+            cfg = config_lib.load_config(args.config, [*args.overrides, f"ppo.num_envs={envs}", f"ppo.rollout_obs={how}"])
             row = {"num_envs": envs, "rollout_obs": how, **update_memory(cfg)}
             row["temp_mb_per_env"] = row["temp_gb"] * 1e3 / envs
             record["results"].append(row)
