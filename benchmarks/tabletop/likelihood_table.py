@@ -32,12 +32,19 @@ from mjxlab.tasks.tabletop import physics  # noqa: E402
 from mjxlab.tasks.tabletop.experiments import material_grid  # noqa: E402
 
 
-def mjx_table(cfg, n, repeats, traced=False):
+def grid_args(cfg, n):
+    """The flat (mass, mu, force, push_time) inputs of material_grid's n x n x forces table, and its shape."""
     c = material_grid.Config(n_mass=n, n_mu=n)
     m, mu = material_grid.grid(c)
     f = np.asarray(c.forces)
-    args = [jnp.asarray(np.broadcast_to(x, (n, n, len(f))).reshape(-1), jnp.float32) for x in (m[:, None, None], mu[None, :, None], f[None, None])]
+    shape = (n, n, len(f))
+    args = [jnp.asarray(np.broadcast_to(x, shape).reshape(-1), jnp.float32) for x in (m[:, None, None], mu[None, :, None], f[None, None])]
     args.append(jnp.full_like(args[0], cfg.push_time))
+    return args, shape
+
+
+def mjx_table(cfg, n, repeats, traced=False):
+    args, _ = grid_args(cfg, n)
     t0 = time.perf_counter(); fn = jax.jit(jax.vmap(physics.make_push_sim(cfg))).lower(*args).compile(); compile_s = time.perf_counter() - t0
     times = []
     for _ in range(repeats):

@@ -38,6 +38,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _record import save  # noqa: E402
+from likelihood_table import grid_args  # noqa: E402
 
 from mjxlab.run import provenance as prov  # noqa: E402
 from mjxlab.tasks.tabletop import physics, scenes  # noqa: E402
@@ -60,13 +61,8 @@ def _timed(fn, args, repeats):
 
 def push_table(cap, n, repeats):
     """D [n, n, n_forces] with material_grid's push settings under this cap, as likelihood_table builds it."""
-    mc = material_grid.Config(n_mass=n, n_mu=n)
-    cfg = dataclasses.replace(mc.push, solver_iterations=cap[0], solver_ls_iterations=cap[1])
-    m, mu = material_grid.grid(mc)
-    f = np.asarray(mc.forces)
-    shape = (n, n, len(f))
-    args = [jnp.asarray(np.broadcast_to(x, shape).reshape(-1), jnp.float32) for x in (m[:, None, None], mu[None, :, None], f[None, None])]
-    args.append(jnp.full_like(args[0], cfg.push_time))
+    cfg = dataclasses.replace(material_grid.Config().push, solver_iterations=cap[0], solver_ls_iterations=cap[1])
+    args, shape = grid_args(cfg, n)
     (disp, _), compile_s, run_s = _timed(jax.vmap(physics.make_push_sim(cfg)), args, repeats)
     return np.asarray(disp).reshape(shape), compile_s, run_s
 
