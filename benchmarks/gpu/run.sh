@@ -81,8 +81,9 @@ lane-competence)
     --runs /tmp/runs 2>&1 | log
   r=$(ls -d /tmp/runs/* 2>/dev/null | head -1)
   if [ -n "$r" ]; then
-    timeout ${EVAL_S:-55} mjxlab eval $r --tracks carolo_alt --no-video 2>&1 | log
-    [ -n "${EVAL_GENERATE:-}" ] && timeout ${EVAL_S:-55} mjxlab eval $r --generate $EVAL_GENERATE --no-video 2>&1 | log
+    # the held-out courses first (the figure); EVAL_ARGS: more eval options (e.g. --seeds 1)
+    [ -n "${EVAL_GENERATE:-}" ] && timeout ${EVAL_S:-55} mjxlab eval $r --generate $EVAL_GENERATE --no-video ${EVAL_ARGS:-} 2>&1 | log
+    timeout ${EVAL_S:-55} mjxlab eval $r --tracks carolo_alt --no-video ${EVAL_ARGS:-} 2>&1 | log
     tar czf $OUT/lane_sweep_run.tgz --exclude=checkpoints -C /tmp/runs .
   fi
   ;;
