@@ -101,7 +101,7 @@ lane-competence)
   ;;
 long)
   # one training run longer than a call: LONG_CONFIG (+ LONG_ITEMS) trains until LONG_S, then SIGINT (the host loop
-  # saves a checkpoint); the next call of this stage on the same warm machine (issued inside its idle window: /tmp
+  # saves a checkpoint; KILL 25 s later if a compile holds the signal off); the next call of this stage on the same warm machine (issued inside its idle window: /tmp
   # survives, the carried tree does not) resumes it. The call in which the run finishes runs each ";"-separated
   # LONG_EVALS set as `mjxlab eval RUN <set>` (e.g. "--generate 1000-1031 --no-video;--tracks carolo_alt --no-video").
   # LONG_TAG names the run (a stale /tmp from another session is never resumed by mistake).
@@ -109,9 +109,9 @@ long)
   r=$(ls -d $base/*/ 2>/dev/null | head -1)
   if [ -n "$r" ]; then
     echo "resuming $r" | log
-    timeout -s INT ${LONG_S:-540} mjxlab train --resume $r 2>&1 | log
+    timeout -s INT -k 25 ${LONG_S:-540} mjxlab train --resume $r 2>&1 | log
   else
-    timeout -s INT ${LONG_S:-540} mjxlab train ${LONG_CONFIG:?LONG_CONFIG is the config file} ${LONG_ITEMS:-} \
+    timeout -s INT -k 25 ${LONG_S:-540} mjxlab train ${LONG_CONFIG:?LONG_CONFIG is the config file} ${LONG_ITEMS:-} \
       --runs $base 2>&1 | log
     r=$(ls -d $base/*/ 2>/dev/null | head -1)
   fi
