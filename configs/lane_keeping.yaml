@@ -1,5 +1,5 @@
 # Lane keeping, full GPU config: MJX physics, the seed's network, domain randomisation on.
-# One H100: 4096 envs x 32 steps per update, 5 epochs, 8 minibatches.
+# One H100: 4096 envs x 32 steps per update, 5 epochs, 32 minibatches of 4096 frames.
 task: lane_keeping
 env:
   backend: mjx
@@ -27,7 +27,11 @@ env:
 ppo:
   num_envs: 4096
   unroll_length: 32
-  num_minibatches: 8
+  # 32 minibatches, not 8: the same compute per update in 4x the gradient steps. With 8 the config had not
+  # learned to drive after 50 updates (benchmarks/results/lane_competence_courses64_gpu_h100.json); on the CPU
+  # preset, 32 reach median progress 1.0 by update 20 where 4 are at 0.57
+  # (benchmarks/results/lane_minibatches_courses_quick_cpu.json). Its GPU rate is not measured yet.
+  num_minibatches: 32
   total_env_steps: 20_000_000
   updates_per_chunk: 5
   normalize_rewards: true

@@ -64,8 +64,8 @@ lane-variants)
   ;;
 lane-memory)
   # XLA's memory plan of one PPO update on this GPU (compile only, nothing runs): float32 against uint8 frames, and
-  # MEMORY_ITEMS (";"-separated override sets, e.g. ppo.num_minibatches=32: is it the minibatch's activations?)
-  IFS=';' read -ra sets <<< "${MEMORY_ITEMS:-env.backend=kinematic;env.backend=kinematic ppo.num_minibatches=32}"
+  # MEMORY_ITEMS (";"-separated override sets; the config's 32 minibatches against the former 8: the minibatch's activations)
+  IFS=';' read -ra sets <<< "${MEMORY_ITEMS:-env.backend=kinematic;env.backend=kinematic ppo.num_minibatches=8}"
   i=0
   for set in "${sets[@]}"; do
     i=$((i + 1))
