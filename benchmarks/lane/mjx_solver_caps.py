@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--robots", type=int, default=256)
     ap.add_argument("--out", type=Path, help="default: benchmarks/results/lane_mjx_solver_caps_<backend>.json")
     args = ap.parse_args(argv)
-    device = provenance.cpu_device() if jax.default_backend() == "cpu" else provenance.jax_device()
+    device = provenance.backend_device()
     record = {**provenance.record_header(sys.argv if argv is None else ["benchmarks/lane/mjx_solver_caps.py", *argv], REPO, device),
               "benchmark": "lane_mjx_solver_caps", "jax": jax.__version__, "commanded": {"speed_mm_s": SPEED_MM_S, "turn_deg_s": TURN_DEG_S},
               "results": []}

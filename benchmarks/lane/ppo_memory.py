@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rollout-obs", nargs="+", default=["float32", "uint8_levels"])
     ap.add_argument("--out", type=Path, help="default: benchmarks/results/lane_ppo_memory_<backend>.json")
     args = ap.parse_args(argv)
-    device = provenance.cpu_device() if jax.default_backend() == "cpu" else provenance.jax_device()
+    device = provenance.backend_device()
     record = {**provenance.record_header(sys.argv if argv is None else ["benchmarks/lane/ppo_memory.py", *argv], REPO, device),
               "benchmark": "lane_ppo_memory", "jax": jax.__version__, "config": str(args.config), "overrides": args.overrides, "results": []}
     out = args.out or provenance.results_dir(REPO / "benchmarks" / "results") / f"lane_ppo_memory_{jax.default_backend()}.json"

@@ -91,6 +91,14 @@ def jax_device() -> str:
     return f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
 
 
+def backend_device() -> str:
+    """The device a JAX script runs on, for its record: the CPU's model on the CPU backend (where
+    `jax_device` would say only "cpu:cpu"), else `jax_device()`."""
+    import jax
+
+    return cpu_device() if jax.default_backend() == "cpu" else jax_device()
+
+
 def loadavg() -> list[float]:
     """The 1, 5 and 15 minute load averages, 2 decimals: the machine may be shared."""
     return [round(x, 2) for x in os.getloadavg()]
