@@ -13,7 +13,11 @@ Every normalisation is folded into the graph (ImageNet mean/std on the image, th
 per-joint state/action mean/std), so the runtime does nothing beyond u8 / 255; the metadata
 states what was folded in (`*_in_graph`) for anyone reading the file. Beside the model goes
 `<stem>.parity.json`: JAX vs onnxruntime on recorded observations (the run's demonstration
-frames, decoded as the Pi decodes them), the max abs difference in degrees. A model that breaks
+frames, decoded as the Pi decodes them), the max abs difference in degrees. Before it is checked
+the graph goes through `mjxlab_deploy.arm.graph_passes.fold_exact` (the backbone's frozen batch
+norm folded into its convolutions, the stem's pad into its pool: the same numbers, and on a
+2-core CPU the seed-size model's inference on one thread falls from ~270 to ~160 ms), so the
+parity is that of the file the server runs. A model that breaks
 the contract is not kept: `contract.check_model` runs before it is written, and
 `mjxlab_deploy.arm.policy_runner.ArmPolicy` loads it as the server will.
 
@@ -43,6 +47,7 @@ from mjxlab.tasks.arm import demos as demos_lib
 from mjxlab.tasks.arm import job
 from mjxlab.tasks.arm.arm import HOME_DEG, LIMITS_DEG
 from mjxlab_deploy.arm import JOINT_NAMES, NUM_JOINTS
+from mjxlab_deploy.arm.graph_passes import fold_exact
 from mjxlab_deploy.contract import Contract, ContractError, TensorSpec
 from mjxlab_deploy.onnx_model import check_probe
 
@@ -177,7 +182,7 @@ def export_policy(cfg: Any, model: ACT, variables: dict, norm: Normalizer, out: 
     fn = policy_function(model, variables, norm)
     n_params = param_count(variables["params"])
     t0 = time.time()
-    onnx_model = add_metadata(convert(fn, c, opset), metadata(cfg, norm, n_params))
+    onnx_model, folds = fold_exact(add_metadata(convert(fn, c, opset), metadata(cfg, norm, n_params)))
     convert_s = time.time() - t0
     policy = write_checked(onnx_model, out, opset, arm_contract(c))
     session = policy.session
@@ -196,6 +201,7 @@ def export_policy(cfg: Any, model: ACT, variables: dict, norm: Normalizer, out: 
         "params_in_graph": n_params - param_count(variables["params"].get("cvae", {})),  # the CVAE encoder is training-only
         "model_bytes": out.stat().st_size,
         "convert_seconds": round(convert_s, 2),
+        "graph_passes": folds,
         "observations": int(len(images)),
         "max_abs_diff_actions_deg": max_diff,
         "max_abs_diff_actions_deg_per_joint": diff.max(axis=(0, 1)).tolist(),

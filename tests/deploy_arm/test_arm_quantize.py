@@ -11,7 +11,7 @@ import onnxruntime as ort
 import pytest
 from arm_testlib import make_tiny_act, make_tiny_conv_act, write_episodes
 
-from mjxlab_deploy.arm import quantize
+from mjxlab_deploy.arm import graph_passes, quantize
 from mjxlab_deploy.arm.policy_runner import ArmPolicy
 
 
@@ -24,7 +24,7 @@ def _run(model, image, state):
 def test_batch_norm_chains_fold_into_the_convolutions_exactly(tmp_path):
     path = make_tiny_conv_act(tmp_path / "conv.onnx")
     model = onnx.load(str(path))
-    assert quantize.fold_conv_affine(model) == 2
+    assert graph_passes.fold_conv_affine(model) == 2
     ops = [n.op_type for n in model.graph.node]
     assert ops.count("Sub") == 0 and ops.count("Mul") == 0 and ops.count("Conv") == 2
     rng = np.random.default_rng(0)
@@ -36,7 +36,7 @@ def test_batch_norm_chains_fold_into_the_convolutions_exactly(tmp_path):
 def test_the_stems_minus_inf_pad_folds_into_its_max_pool_exactly(tmp_path):
     path = make_tiny_conv_act(tmp_path / "conv.onnx")
     model = onnx.load(str(path))
-    assert quantize.fold_pad_into_maxpool(model) == 1
+    assert graph_passes.fold_pad_into_maxpool(model) == 1
     assert "Pad" not in [n.op_type for n in model.graph.node]
     rng = np.random.default_rng(2)
     image = rng.random((2, 3, 24, 32), dtype=np.float32)
@@ -51,7 +51,7 @@ def test_a_chain_stops_where_its_result_has_another_reader(tmp_path):
     model.graph.node.append(onnx.helper.make_node("Identity", ["sub_1"], ["sub_1_copy"]))
     model.graph.output.append(onnx.helper.make_tensor_value_info("sub_1_copy", onnx.TensorProto.FLOAT, ["N", 8, 12, 16]))
     onnx.save(model, str(path))
-    assert quantize.fold_conv_affine(model) == 2
+    assert graph_passes.fold_conv_affine(model) == 2
     assert [n.op_type for n in model.graph.node].count("Mul") == 2  # the first chain's two Muls stay
     rng = np.random.default_rng(1)
     feeds = {"image": rng.random((1, 3, 24, 32), dtype=np.float32), "state": np.full((1, 5), 90.0, np.float32)}

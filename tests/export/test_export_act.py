@@ -53,6 +53,19 @@ def test_parity_report_on_recorded_frames(act_exported):
     assert report["latency_fp32_1thread"]["p50_ms"] > 0
 
 
+def test_the_backbones_batch_norm_is_folded_into_its_convolutions(act_exported):
+    # what the server runs has no per-channel arithmetic between convolutions (it costs the seed-size
+    # model ~40 % of its CPU inference); the parity above is of this folded file
+    _, _, out, report, _ = act_exported
+    graph = onnx.load(str(out)).graph
+    assert report["graph_passes"]["folded_conv_affine_chains"] >= 1 and report["graph_passes"]["folded_pad_maxpool"] == 1
+    producer = {o: n for n in graph.node for o in n.output}
+    after_conv = [n.op_type for n in graph.node if n.op_type in ("Sub", "Mul", "Add", "Div")
+                  and n.input[0] in producer and producer[n.input[0]].op_type == "Conv"
+                  and all(i in {t.name for t in graph.initializer} for i in n.input[1:])]
+    assert after_conv == [] and "Pad" not in {n.op_type for n in graph.node}
+
+
 def test_metadata_and_the_contract_the_server_checks(act_exported):
     from mjxlab_deploy.arm.policy_runner import ArmPolicy
 
