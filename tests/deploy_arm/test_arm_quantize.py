@@ -91,3 +91,19 @@ def test_quantize_names_what_is_missing(tmp_path):
     with pytest.raises(ValueError, match="no finished episodes"):
         quantize.quantize(fp32, tmp_path / "empty", tmp_path / "out.onnx")
     assert quantize.main([str(fp32), str(tmp_path / "empty"), "--out", str(tmp_path / "out.onnx")]) == 2
+
+
+def test_an_old_export_is_folded_from_the_command_line_to_the_same_actions(tmp_path, capsys):
+    old = make_tiny_conv_act(tmp_path / "old.onnx")
+    assert graph_passes.main([str(old), "--out", str(tmp_path / "new.onnx")]) == 0
+    assert "2 conv chains and 1 pools folded" in capsys.readouterr().out
+    new = ArmPolicy(str(tmp_path / "new.onnx"), threads=1)  # still the arm contract, metadata kept
+    assert new.spec == ArmPolicy(str(old), threads=1).spec
+    ops = [n.op_type for n in onnx.load(str(tmp_path / "new.onnx")).graph.node]
+    assert "Pad" not in ops and "Sub" not in ops
+    rng = np.random.default_rng(3)
+    image = rng.random((2, 3, 24, 32), dtype=np.float32)
+    state = rng.uniform(60, 120, (2, 5)).astype(np.float32)
+    np.testing.assert_allclose(_run(tmp_path / "new.onnx", image, state), _run(old, image, state), atol=1e-4)
+    with pytest.raises(SystemExit):
+        graph_passes.main([str(tmp_path / "missing.onnx"), "--out", str(tmp_path / "x.onnx")])

@@ -182,3 +182,25 @@ def fold_exact(model: Any) -> tuple[Any, dict[str, int]]:
     counts = {"folded_conv_affine_chains": fold_conv_affine(folded), "folded_pad_maxpool": fold_pad_into_maxpool(folded)}
     onnx.helper.set_model_props(folded, {p.key: p.value for p in model.metadata_props})
     return folded, counts
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m mjxlab_deploy.arm.graph_passes OLD.onnx --out NEW.onnx``: the passes on a file
+    exported before `mjxlab export` ran them (a file that has had them comes out the same)."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m mjxlab_deploy.arm.graph_passes", description=main.__doc__.splitlines()[0])
+    p.add_argument("model", help="an exported arm policy (.onnx)")
+    p.add_argument("--out", required=True, help="where the folded model goes")
+    args = p.parse_args(argv)
+    onnx = require_onnx()
+    if not Path(args.model).is_file():
+        p.error(f"{args.model}: no such file")
+    folded, counts = fold_exact(onnx.load(args.model))
+    onnx.save(folded, args.out)
+    print(f"{args.out}: {counts['folded_conv_affine_chains']} conv chains and {counts['folded_pad_maxpool']} pools folded")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
