@@ -105,6 +105,7 @@ long)
   # survives, the carried tree does not) resumes it. The call in which the run finishes runs each ";"-separated
   # LONG_EVALS set as `mjxlab eval RUN <set>` (e.g. "--generate 1000-1031 --no-video;--tracks carolo_alt --no-video").
   # LONG_TAG names the run (a stale /tmp from another session is never resumed by mistake).
+  # Its record, from the run directory (long_run.tgz unpacked) and each call's log: benchmarks/gpu/record_long.py.
   base=/tmp/long-${LONG_TAG:?LONG_TAG names the run}
   r=$(ls -d $base/*/ 2>/dev/null | head -1)
   if [ -n "$r" ]; then
