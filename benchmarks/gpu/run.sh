@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU figures, one stage per device call (issue "The GPU figures"):
-#   bash benchmarks/gpu/run.sh lane-throughput | lane-physics | lane-profile | lane-brax | lane-variants | lane-memory | playground | lane-competence | long | long-parts | tabletop | act | field-graph
+#   bash benchmarks/gpu/run.sh lane-throughput | lane-physics | lane-profile | lane-brax | lane-variants | lane-memory | playground | lane-competence | long | long-parts | tabletop | tabletop-benchmark | act | field-graph
 # Run on the device machine with .whl carried (bash benchmarks/gpu/wheels.sh fills it here).
 # Every measurement has its own time limit and writes its JSON into $OUT as soon as it is done, so
 # a call that is cut keeps what it measured; each stage's limits add up to <= 580 s (one 600 s call). MJXLAB_COMMIT names the commit (the copy has no .git).
@@ -147,6 +147,12 @@ tabletop)
     --cpu-sims 4000 --solvers ${SOLVERS:-100/50 8/8} 2>&1 | log
   timeout ${SCENE_S:-250} python3 benchmarks/tabletop/scene_throughput.py --batch ${SCENE_BATCH:-1024} --profile --solvers ${SOLVERS:-100/50 8/8} 2>&1 | log
   ;;
+tabletop-benchmark)
+  # Section 6 at its full size (the Config defaults: 2,000 episodes, 64x64, three seeds): the certified
+  # image-vs-state verdict and its evidence bundle (results JSON, CSVs, plots) come back as one tarball
+  timeout ${S6_S:-540} mjxlab experiment push_benchmark ${S6_ITEMS:-} --results /tmp/s6 2>&1 | log
+  [ -n "$(ls /tmp/s6 2>/dev/null)" ] && tar czf $OUT/push_benchmark.tgz -C /tmp/s6 .
+  ;;
 act)
   # ours (Flax) vs LeRobot ACT 0.6.1 at the seed's sizes, same demos, each side in its own process
   W=/tmp/avl
@@ -165,6 +171,6 @@ field-graph)
   [ -n "$(ls /tmp/fg 2>/dev/null)" ] && tar czf $OUT/field_graph_run.tgz --exclude=checkpoints -C /tmp/fg .
   timeout ${NF_S:-200} mjxlab experiment neural_field configs/field_graph/neural_field.yaml --results $OUT/neural_field 2>&1 | log
   ;;
-*) echo "unknown stage $stage: lane-throughput | lane-physics | lane-profile | lane-brax | lane-variants | lane-memory | playground | lane-competence | long | long-parts | tabletop | act | field-graph"; exit 2 ;;
+*) echo "unknown stage $stage: lane-throughput | lane-physics | lane-profile | lane-brax | lane-variants | lane-memory | playground | lane-competence | long | long-parts | tabletop | tabletop-benchmark | act | field-graph"; exit 2 ;;
 esac
 ls -la $OUT

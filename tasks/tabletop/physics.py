@@ -99,6 +99,19 @@ def _batched_push_cached(cfg: PushConfig):
     return jax.jit(jax.vmap(make_push_sim(cfg)))
 
 
+# XLA:CPU (jaxlib 0.10.2, 2-core machine) never finishes one execution of 4,000 pushes: its threads
+# all sit idle waiting for work (2,048 pushes take 19 s). On the CPU a batch runs in chunks of this many.
+CPU_MAX_PUSHES_PER_EXECUTION = 1024
+
+
+def execution_chunk(chunk: int, n: int, backend: str) -> int:
+    """The chunk `push_batch` runs `n` pushes in: `chunk` if set, else one execution, except on
+    the CPU where a batch above CPU_MAX_PUSHES_PER_EXECUTION is split (the same numbers)."""
+    if chunk > 0:
+        return chunk
+    return CPU_MAX_PUSHES_PER_EXECUTION if backend == "cpu" and n > CPU_MAX_PUSHES_PER_EXECUTION else 0
+
+
 def push_batch(cfg: PushConfig, mass, mu, force):
     """Displacements of many pushes (broadcast inputs). With cfg.chunk, pads to fixed chunks so
     every caller shares one compilation (why: MJX compiles take tens of seconds on CPU)."""
@@ -108,12 +121,13 @@ def push_batch(cfg: PushConfig, mass, mu, force):
     fn = _batched_push_cached(dataclasses.replace(cfg, push_time=0.0))
     flat.append(jnp.full_like(flat[0], cfg.push_time))
     n = flat[0].shape[0]
-    if cfg.chunk <= 0:
+    chunk = execution_chunk(cfg.chunk, n, jax.default_backend())
+    if chunk <= 0:
         disp, traj = fn(*flat)
     else:
-        pad = (-n) % cfg.chunk
+        pad = (-n) % chunk
         padded = [jnp.concatenate([x, jnp.full((pad,), x[0])]) for x in flat]
-        outs = [fn(*(x[i:i + cfg.chunk] for x in padded)) for i in range(0, n + pad, cfg.chunk)]
+        outs = [fn(*(x[i:i + chunk] for x in padded)) for i in range(0, n + pad, chunk)]
         disp = jnp.concatenate([o[0] for o in outs])[:n]
         traj = jnp.concatenate([o[1] for o in outs])[:n]
     return disp.reshape(shape), traj.reshape(shape + (cfg.n_traj,))

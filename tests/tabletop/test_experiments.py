@@ -28,6 +28,15 @@ def test_push_pair_coulomb_matches_mjx(tmp_path):
         assert (tmp_path / f).is_file()
 
 
+def test_a_large_batch_of_pushes_runs_in_chunks_on_the_cpu_only():
+    # one CPU execution of ~4,000 pushes never finishes (XLA:CPU threads idle): push_batch splits it there
+    cap = physics.CPU_MAX_PUSHES_PER_EXECUTION
+    assert physics.execution_chunk(0, 4000, "cpu") == cap
+    assert physics.execution_chunk(0, cap, "cpu") == 0  # small batches stay one execution
+    assert physics.execution_chunk(0, 4000, "gpu") == 0
+    assert physics.execution_chunk(64, 4000, "cpu") == 64  # a chunk the config asks for wins
+
+
 def test_capped_push_solver_reaches_the_model_and_still_slides_as_coulomb():
     """PushConfig.solver_iterations / solver_ls_iterations land in the MJX model's opt, and a push
     with the solver capped at 8/8 (benchmarks/tabletop/solver_caps.py) still slides as Coulomb
