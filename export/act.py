@@ -15,8 +15,8 @@ states what was folded in (`*_in_graph`) for anyone reading the file. Beside the
 `<stem>.parity.json`: JAX vs onnxruntime on recorded observations (the run's demonstration
 frames, decoded as the Pi decodes them), the max abs difference in degrees. Before it is checked
 the graph goes through `mjxlab_deploy.arm.graph_passes.fold_exact` (the backbone's frozen batch
-norm folded into its convolutions, the stem's pad into its pool: the same numbers, and on a
-2-core CPU the seed-size model's inference on one thread falls from ~270 to ~160 ms), so the
+norm folded into its convolutions, the stem's pad into its pool: the same numbers in 0.81-0.87x
+the inference time of the seed-size model on a 2-core CPU, timed interleaved), so the
 parity is that of the file the server runs. A model that breaks
 the contract is not kept: `contract.check_model` runs before it is written, and
 `mjxlab_deploy.arm.policy_runner.ArmPolicy` loads it as the server will.
