@@ -3,7 +3,9 @@
 Both backends take the same wheel ground speeds (mm/s, from `kinematics.wheel_speeds`, which
 applies the motor model) and report the pose in mm and radians, so the env does not care which
 one runs. The MJX model: a 0.75 kg chassis on two 30 mm wheels 90 mm apart (velocity-servoed
-hinge joints) and two frictionless casters, on a floor whose friction is randomised.
+hinge joints) and two frictionless casters (their contacts take the caster's condim 1 by priority:
+without it MuJoCo combines by max, the casters scrub at the floor's friction and the robot cannot
+turn), on a floor whose friction is randomised.
 """
 
 from __future__ import annotations
@@ -31,8 +33,8 @@ EYEBOT_XML = f"""
     <body name="chassis" pos="0 0 {WHEEL_RADIUS_M}">
       <freejoint name="root"/>
       <geom name="body" type="box" size="0.09 0.07 0.03" pos="-0.02 0 0.035" mass="0.75" contype="0"/>
-      <geom name="caster_rear" type="sphere" size="0.01" pos="-0.085 0 -0.0196" mass="0.01" condim="1"/>
-      <geom name="caster_front" type="sphere" size="0.01" pos="0.065 0 -0.0196" mass="0.01" condim="1"/>
+      <geom name="caster_rear" type="sphere" size="0.01" pos="-0.085 0 -0.0196" mass="0.01" condim="1" priority="1"/>
+      <geom name="caster_front" type="sphere" size="0.01" pos="0.065 0 -0.0196" mass="0.01" condim="1" priority="1"/>
       <body name="wheel_left" pos="0 {WHEEL_BASE_MM / 2000} 0">
         <joint name="left" type="hinge" axis="0 1 0" damping="0.0005"/>
         <geom name="wheel_left" type="sphere" size="{WHEEL_RADIUS_M}" mass="0.03"/>

@@ -79,17 +79,20 @@ def _frame_after(sim, commands):
 
 
 def test_mjx_robot_tracks_the_kinematic_model():
-    """MJX physics (contacts, wheel servos) drives and turns at about the commanded rates.
+    """MJX physics (contacts, wheel servos) drives and turns at the commanded rates, up to full lock.
 
-    Soft contacts creep: at 5 ms steps the wheels slip ~5% driving straight and ~20% turning
-    (the casters scrub), so the bounds are 10% and 25%: the kinematic model is exact, MJX is not.
+    Soft contacts creep a little (~1% straight, ~8% turning at 5 ms steps), so the bounds are 5% and
+    12%. The casters must not scrub: while their contacts took the floor's friction (MuJoCo combines
+    condim and friction by max unless a geom has priority), the robot turned 24 deg/s for 30
+    commanded and 8.7 deg/s at full lock (90), and no policy could take a corner.
     """
     env = LaneKeepingEnv(LaneEnvConfig(backend="mjx"))
-    poses, _, _, _, _ = drive(env, [0.0] * 10 + [1 / 3] * 10)
+    poses, _, _, _, _ = drive(env, [0.0] * 10 + [1 / 3] * 10 + [1.0] * 10)
     speed = np.hypot(*(poses[9, :2] - poses[4, :2])) / 0.5
-    assert speed == pytest.approx(150.0, rel=0.1)
-    rate = np.degrees(poses[19, 2] - poses[14, 2]) / 0.5
-    assert rate == pytest.approx(30.0, rel=0.25)
+    assert speed == pytest.approx(150.0, rel=0.05)
+    yaw = np.degrees(np.unwrap(poses[:, 2]))
+    assert (yaw[19] - yaw[14]) / 0.5 == pytest.approx(30.0, rel=0.12)
+    assert (yaw[29] - yaw[24]) / 0.5 == pytest.approx(90.0, rel=0.12)
 
 
 def test_rewind_restarts_a_failed_training_episode_at_the_entry_of_an_earlier_box(kinematic_env):
