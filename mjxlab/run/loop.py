@@ -238,14 +238,15 @@ def run_loop(
             row = {**tagged, **_row_of(metrics), **t.counters(state), "wall_clock_s": wall_clock()}
             out_of_time = bool(loop.time_limit_s) and wall_clock() >= loop.time_limit_s
             is_last = step >= t.total_steps or out_of_time
+            # saved before the evaluation: a long final evaluation cut by a hard kill loses no training
+            if is_last or (chunk_index + 1) % loop.checkpoint_every_chunks == 0:
+                save("final" if is_last else "periodic")
             if evaluate is not None and (is_last or (loop.eval_every_chunks and (chunk_index + 1) % loop.eval_every_chunks == 0)):
                 row.update(evaluate(state, chunk_index))
                 keep_if_best(row)
             logger.log(step, row)
             summary = {unit: step, **row}
             progress.update(step, row, _eval_text(row, loop.best_metric), is_last)
-            if is_last or (chunk_index + 1) % loop.checkpoint_every_chunks == 0:
-                save("final" if is_last else "periodic")
             chunk_index += 1
             if out_of_time:
                 summary["stopped_at_time_limit_s"] = loop.time_limit_s

@@ -1,0 +1,46 @@
+"""The host loop's promise under a hard kill: training that finished is on disk before the
+(possibly long) final evaluation starts, so a run killed during it resumes with nothing to redo."""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mjxlab.run.checkpoint import Checkpointer
+from mjxlab.run.loop import LoopConfig, Trainable, checkpoint_dir, run_loop
+from mjxlab.run.rundir import RunDir
+
+
+@dataclass
+class NoConfig:
+    task: str = "none"
+
+
+def counting_trainable(total: int = 30, per_chunk: int = 10) -> Trainable:
+    return Trainable(
+        init=lambda: {"n": np.int64(0)},
+        chunk=lambda s: ({"n": s["n"] + per_chunk}, {"loss": np.float32(1.0)}),
+        steps=lambda s: int(s["n"]),
+        total_steps=total,
+        chunk_steps=per_chunk,
+        step_unit="env_steps",
+        checkpoint_tree=lambda s: s,
+        restore=lambda s, tree: {"n": np.int64(tree["n"])},
+    )
+
+
+def test_the_last_chunk_is_checkpointed_before_the_final_evaluation_runs(tmp_path):
+    run = RunDir.create(tmp_path, "loop", NoConfig())
+    seen = {}
+
+    def evaluate(state, chunk_index):
+        if int(state["n"]) == 30:  # the final evaluation: what would a kill now leave on disk?
+            seen["latest_checkpoint"] = Checkpointer(checkpoint_dir(run)).latest_step()
+        return {"eval/score": float(state["n"])}
+
+    loop = LoopConfig(eval_every_chunks=0, checkpoint_every_chunks=100, progress_bar=False)
+    _, summary = run_loop(counting_trainable(), loop, run, evaluate)
+    assert seen["latest_checkpoint"] == 30
+    assert summary["eval/score"] == 30.0
+    # resumed after that kill: nothing left to train, the final state is evaluated once
+    _, again = run_loop(counting_trainable(), loop, run, evaluate, resume=True)
+    assert again["env_steps"] == 30 and again["eval/score"] == 30.0
