@@ -64,6 +64,8 @@ class EvalRequest:
     seeds: int = option(0, "repeats of the spawn catalogue (0: the run's eval.seeds)")
     video: bool = option(True, "write a rollout GIF of seed 0")
     checkpoint: str = option("last", "last, best or a step number")
+    backend: str = option("", "the robot to drive: mjx or kinematic (default: the run's), e.g. a policy trained on the "
+                              "kinematic twin under MJX physics")
 
 
 def build_network(cfg: Config) -> ActorCritic:
@@ -218,6 +220,10 @@ def evaluate(run: RunDir, request: EvalRequest = EvalRequest(), state: ppo_lib.T
     cfg = cfg or run.load_config()
     if request.seeds:
         cfg = replace(cfg, eval=replace(cfg.eval, seeds=request.seeds))
+    if request.backend:
+        if request.backend not in ("mjx", "kinematic"):
+            raise config_lib.ConfigError(f"--backend {request.backend!r}: the lane robot is 'mjx' or 'kinematic'")
+        cfg = replace(cfg, env=replace(cfg.env, backend=request.backend))
     track = request.track or None
     which = "last" if state is not None else parse_selector(request.checkpoint)
     courses = evaluation_courses(run, cfg, request)
@@ -231,7 +237,7 @@ def evaluate(run: RunDir, request: EvalRequest = EvalRequest(), state: ppo_lib.T
         return evaluate_courses(run, cfg, request, env, policy, rollout, params, which, step)
     num_seeds = jax.tree.leaves(params)[0].shape[0]
     track_name = Path(str(env.world.track.source)).stem
-    out = run.eval / (f"{which}-{track_name}" + (f"-x{request.seeds}" if request.seeds else ""))
+    out = run.eval / (f"{which}-{track_name}" + _variant(request))
     at = f" (env_steps {step:,})" if isinstance(step, int) else ""
     print(f"evaluating checkpoint {which}{at} on track {track_name}: {env.num_spawns} spawns x {cfg.eval.seeds} repeat(s) x "
           f"{num_seeds} seed(s), deterministic policy, up to {cfg.eval.max_steps} steps ...", flush=True)
@@ -259,6 +265,11 @@ def evaluate(run: RunDir, request: EvalRequest = EvalRequest(), state: ppo_lib.T
     return {k: v for k, v in overall.items() if not k.endswith("failure_histogram")}
 
 
+def _variant(request: EvalRequest) -> str:
+    """The eval folder's suffix for what the request changed: repeats, robot backend."""
+    return (f"-x{request.seeds}" if request.seeds else "") + (f"-{request.backend}" if request.backend else "")
+
+
 def _rollout_per_seed_and_pooled(rollout, params, num_seeds: int, summarize, write) -> tuple[dict, list[dict], dict]:
     """The deterministic eval rollout of every trained seed: each seed summarised and written
     (`write(i, episodes, summary)`), then the episodes of all seeds pooled and summarised.
@@ -282,7 +293,7 @@ def evaluate_courses(run: RunDir, cfg: Config, request: EvalRequest, env: LaneKe
     identity = lambda spec: spec.seed if spec.seed is not None else str(Path(spec.file).resolve())  # noqa: E731
     trained = {identity(spec) for spec in courses_lib.course_specs(cfg.env.track, cfg.env.tracks)}
     label = courses_lib.courses_label(env.course_specs)
-    out = run.eval / (f"{which}-courses-{label}" + (f"-x{request.seeds}" if request.seeds else ""))
+    out = run.eval / (f"{which}-courses-{label}" + _variant(request))
     num_seeds = jax.tree.leaves(params)[0].shape[0]
     spawns = sum(len(w.spawns) for w in env.courses)
     at = f" (env_steps {step:,})" if isinstance(step, int) else ""

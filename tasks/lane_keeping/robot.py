@@ -3,9 +3,11 @@
 Both backends take the same wheel ground speeds (mm/s, from `kinematics.wheel_speeds`, which
 applies the motor model) and report the pose in mm and radians, so the env does not care which
 one runs. The MJX model: a 0.75 kg chassis on two 30 mm wheels 90 mm apart (velocity-servoed
-hinge joints) and two frictionless casters (their contacts take the caster's condim 1 by priority:
-without it MuJoCo combines by max, the casters scrub at the floor's friction and the robot cannot
-turn), on a floor whose friction is randomised.
+hinge joints) and two frictionless casters, on a floor whose friction is randomised. Two details
+keep it on its commands: the casters' contacts take their condim 1 by priority (MuJoCo otherwise
+combines by max, and the casters scrubbed at the floor's friction: full lock turned 8.7 deg/s for
+90), and each wheel joint has a geared motor's reflected inertia (armature 1e-3 kg m^2; the bare
+30 g wheel against its servo at 5 ms steps made the yaw ring).
 """
 
 from __future__ import annotations
@@ -36,11 +38,11 @@ EYEBOT_XML = f"""
       <geom name="caster_rear" type="sphere" size="0.01" pos="-0.085 0 -0.0196" mass="0.01" condim="1" priority="1"/>
       <geom name="caster_front" type="sphere" size="0.01" pos="0.065 0 -0.0196" mass="0.01" condim="1" priority="1"/>
       <body name="wheel_left" pos="0 {WHEEL_BASE_MM / 2000} 0">
-        <joint name="left" type="hinge" axis="0 1 0" damping="0.0005"/>
+        <joint name="left" type="hinge" axis="0 1 0" damping="0.0005" armature="0.001"/>
         <geom name="wheel_left" type="sphere" size="{WHEEL_RADIUS_M}" mass="0.03"/>
       </body>
       <body name="wheel_right" pos="0 {-WHEEL_BASE_MM / 2000} 0">
-        <joint name="right" type="hinge" axis="0 1 0" damping="0.0005"/>
+        <joint name="right" type="hinge" axis="0 1 0" damping="0.0005" armature="0.001"/>
         <geom name="wheel_right" type="sphere" size="{WHEEL_RADIUS_M}" mass="0.03"/>
       </body>
     </body>

@@ -307,3 +307,22 @@ def test_seed_runonnxmodel_calls_drive_our_model(exported):
     eye.VWSetSpeed(0, 0)
     assert commands == our_commands and any(c != 0 for c in commands)
     assert sim.progress == pytest.approx(report["closed_loop"]["onnx_progress"][spawn], abs=1e-9)
+
+
+def test_mjx_physics_drives_the_kinematic_twins_policy_the_same_and_a_bad_backend_is_named(exported):
+    """`mjxlab eval RUN --backend mjx`: the tiny run (trained on the kinematic twin) under MJX
+    contacts and wheel servos. Per episode the same progress: the MJX robot follows its commands as
+    the twin does (before its casters and wheel inertia were fixed it turned at a fraction of them)."""
+    from mjxlab.config import ConfigError
+    from mjxlab.tasks.lane_keeping import job
+
+    run, cfg, _, _ = exported
+    assert cfg.env.backend == "kinematic"
+    twin = job.evaluate(run, job.EvalRequest(seeds=1, video=False))
+    mjx = job.evaluate(run, job.EvalRequest(seeds=1, video=False, backend="mjx"))
+    assert Path(mjx["eval_dir"]).name.endswith("-x1-mjx") and Path(mjx["eval_dir"]) != Path(twin["eval_dir"])
+    progress = [json.loads((Path(e["eval_dir"]) / "seed0_episodes.json").read_text())["progress"] for e in (twin, mjx)]
+    print("progress kinematic", np.round(progress[0], 3), "mjx", np.round(progress[1], 3))
+    np.testing.assert_allclose(progress[1], progress[0], atol=0.02)
+    with pytest.raises(ConfigError, match="--backend 'mujoco'"):
+        job.evaluate(run, job.EvalRequest(seeds=1, video=False, backend="mujoco"))

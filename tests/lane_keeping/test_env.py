@@ -79,20 +79,19 @@ def _frame_after(sim, commands):
 
 
 def test_mjx_robot_tracks_the_kinematic_model():
-    """MJX physics (contacts, wheel servos) drives and turns at the commanded rates, up to full lock.
+    """MJX physics (contacts, wheel servos) drives and turns as the kinematic twin, step by step.
 
-    Soft contacts creep a little (~1% straight, ~8% turning at 5 ms steps), so the bounds are 5% and
-    12%. The casters must not scrub: while their contacts took the floor's friction (MuJoCo combines
-    condim and friction by max unless a geom has priority), the robot turned 24 deg/s for 30
-    commanded and 8.7 deg/s at full lock (90), and no policy could take a corner.
+    Two faults this has caught: casters that scrubbed (MuJoCo combines condim and friction by max
+    unless a geom has priority: full lock turned 8.7 deg/s for 90), and wheels so light against
+    their servo at 5 ms steps that the yaw rang (per-step turns of -0.4 to 8 deg for a steady 3).
     """
     env = LaneKeepingEnv(LaneEnvConfig(backend="mjx"))
     poses, _, _, _, _ = drive(env, [0.0] * 10 + [1 / 3] * 10 + [1.0] * 10)
-    speed = np.hypot(*(poses[9, :2] - poses[4, :2])) / 0.5
-    assert speed == pytest.approx(150.0, rel=0.05)
-    yaw = np.degrees(np.unwrap(poses[:, 2]))
-    assert (yaw[19] - yaw[14]) / 0.5 == pytest.approx(30.0, rel=0.12)
-    assert (yaw[29] - yaw[24]) / 0.5 == pytest.approx(90.0, rel=0.12)
+    step_mm = np.hypot(*np.diff(poses[:, :2], axis=0).T)
+    np.testing.assert_allclose(step_mm, 15.0, rtol=0.02)  # 150 mm/s for 100 ms
+    turn = np.degrees(np.diff(np.unwrap(poses[:, 2])))  # turn[k]: from step k to k + 1
+    np.testing.assert_allclose(turn[10:19], 3.0, atol=0.1)  # 30 deg/s, after the first step of the change
+    np.testing.assert_allclose(turn[20:29], 9.0, atol=0.15)  # full lock: 90 deg/s
 
 
 def test_rewind_restarts_a_failed_training_episode_at_the_entry_of_an_earlier_box(kinematic_env):
