@@ -5,9 +5,8 @@
 For each `iterations/ls_iterations` cap (env.solver_iterations / env.solver_ls_iterations) a batch
 of robots drives straight at 150 mm/s for 1 s, then turns at a commanded 30 deg/s for 1 s and at
 full lock (90 deg/s) for 1 s; the speed and turn rates over the second half of each part are
-compared with the commands, and one
-control step of the batch (20 physics substeps) is timed. A cap is only worth its speed if the
-robot still drives like the uncapped one. Writes benchmarks/results/lane_mjx_solver_caps_<device>.json.
+compared with the commands, and one control step of the batch (20 physics substeps) is timed. A
+cap is only worth its speed if the robot still drives like the uncapped one. Writes benchmarks/results/lane_mjx_solver_caps_<device>.json.
 """
 
 from __future__ import annotations
