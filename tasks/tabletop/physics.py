@@ -122,15 +122,19 @@ def push_batch(cfg: PushConfig, mass, mu, force):
     flat.append(jnp.full_like(flat[0], cfg.push_time))
     n = flat[0].shape[0]
     chunk = execution_chunk(cfg.chunk, n, jax.default_backend())
-    if chunk <= 0:
-        disp, traj = fn(*flat)
-    else:
-        pad = (-n) % chunk
-        padded = [jnp.concatenate([x, jnp.full((pad,), x[0])]) for x in flat]
-        outs = [fn(*(x[i:i + chunk] for x in padded)) for i in range(0, n + pad, chunk)]
-        disp = jnp.concatenate([o[0] for o in outs])[:n]
-        traj = jnp.concatenate([o[1] for o in outs])[:n]
+    disp, traj = fn(*flat) if chunk <= 0 else run_in_chunks(fn, flat, chunk)
     return disp.reshape(shape), traj.reshape(shape + (cfg.n_traj,))
+
+
+def run_in_chunks(fn, columns, chunk: int) -> tuple:
+    """`fn` over equal-length 1-D columns, `chunk` rows a call: the last chunk is padded with each
+    column's first value, so every call has one shape (one compilation); each of `fn`'s outputs is
+    concatenated and cut back to the columns' length."""
+    n = columns[0].shape[0]
+    pad = (-n) % chunk
+    padded = [jnp.concatenate([x, jnp.full((pad,), x[0], x.dtype)]) for x in columns]
+    outs = [fn(*(x[i:i + chunk] for x in padded)) for i in range(0, n + pad, chunk)]
+    return tuple(jnp.concatenate([o[k] for o in outs])[:n] for k in range(len(outs[0])))
 
 
 def coulomb_displacement(mass, mu, force, push_time, g: float = G):

@@ -52,12 +52,8 @@ def run(cfg: Config, out_dir: Path) -> dict:
     H, M, MU, F = (np.broadcast_to(x, (len(mats), len(forces))).reshape(-1) for x in
                    (half[:, None], mass[:, None], mu[:, None], forces[None]))
     fn = jax.jit(jax.vmap(physics.make_grasp_sim(cfg.grasp)))
-    n, c = H.size, cfg.chunk
-    pad = (-n) % c
-    cols = [np.concatenate([x, np.full(pad, x[0])]).astype(np.float32) for x in (H, M, MU, F)]
-    outs = [fn(*(jnp.asarray(x[i:i + c]) for x in cols)) for i in range(0, n + pad, c)]
-    rise = np.concatenate([np.asarray(o[0]) for o in outs])[:n].reshape(len(mats), -1)
-    normal = np.concatenate([np.asarray(o[1]) for o in outs])[:n].reshape(len(mats), -1)
+    cols = [jnp.asarray(x, jnp.float32) for x in (H, M, MU, F)]
+    rise, normal = (np.asarray(v).reshape(len(mats), -1) for v in physics.run_in_chunks(fn, cols, cfg.chunk))
     lifted = rise >= cfg.grasp.lifted_fraction * cfg.grasp.lift_height
     simulated = np.where(normal >= crush[:, None], 2, np.where(lifted, 1, 0))
     scored = np.abs(forces[None] - f_min[:, None]) > cfg.band * f_min[:, None]
