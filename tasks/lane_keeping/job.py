@@ -32,6 +32,7 @@ from . import courses as courses_lib
 from . import evaluate as eval_lib
 from .courses import CourseSpec
 from .env import LaneEnvConfig, LaneKeepingEnv, make_env
+from .robot import BACKENDS
 
 
 @dataclass(frozen=True)
@@ -221,8 +222,8 @@ def evaluate(run: RunDir, request: EvalRequest = EvalRequest(), state: ppo_lib.T
     if request.seeds:
         cfg = replace(cfg, eval=replace(cfg.eval, seeds=request.seeds))
     if request.backend:
-        if request.backend not in ("mjx", "kinematic"):
-            raise config_lib.ConfigError(f"--backend {request.backend!r}: the lane robot is 'mjx' or 'kinematic'")
+        if request.backend not in BACKENDS:
+            raise config_lib.ConfigError(f"--backend {request.backend!r}: the lane robot is {' or '.join(map(repr, BACKENDS))}")
         cfg = replace(cfg, env=replace(cfg.env, backend=request.backend))
     track = request.track or None
     which = "last" if state is not None else parse_selector(request.checkpoint)

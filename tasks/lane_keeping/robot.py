@@ -23,6 +23,7 @@ from mujoco import mjx
 from mjxlab_deploy.lanesim.kinematics import WHEEL_BASE_MM, integrate
 
 WHEEL_RADIUS_M = 0.03
+BACKENDS = ("mjx", "kinematic")  # env.backend
 
 EYEBOT_XML = f"""
 <mujoco model="eyebot8">
@@ -116,4 +117,4 @@ def make_robot(backend: str, control_dt: float = 0.1, iterations: int = 100, ls_
         return KinematicRobot(control_dt)
     if backend == "mjx":
         return MJXRobot(control_dt, iterations=iterations, ls_iterations=ls_iterations)
-    raise ValueError(f"env.backend must be 'mjx' or 'kinematic', got {backend!r}")
+    raise ValueError(f"env.backend must be {' or '.join(map(repr, BACKENDS))}, got {backend!r}")
