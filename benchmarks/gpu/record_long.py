@@ -5,7 +5,8 @@
         [--note TEXT] --out benchmarks/results/NAME.json
 
 RUN_DIR is the run directory as it came back (`long_run.tgz` unpacked: config, metrics, summary,
-eval/); the logs are each call's `log-long.txt`, in call order. The record keeps what each call
+eval/), or, for a run that has not finished (a call cut it, or it is still to be resumed), a folder
+with the metrics.jsonl and config.yaml the call sent back: its summary is then null. The logs are each call's `log-long.txt`, in call order. The record keeps what each call
 did (the step it resumed from, where it stopped, its throughput lines), the run's summary and every
 `eval/*.json`, a thinned training curve, and the exported ONNX's sha256 where the log has one.
 """
@@ -67,9 +68,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
 
-    missing = [str(f) for f in [args.run_dir / "summary.json", args.device_file, *args.logs] if not f.exists()]
+    missing = [str(f) for f in [args.run_dir / "metrics.jsonl", args.device_file, *args.logs] if not f.exists()]
     if missing:
         sys.exit(f"record_long: missing {', '.join(missing)} (unpack long_run.tgz into RUN_DIR; pass each call's files)")
+    summary = args.run_dir / "summary.json"
     logs = [f.read_text() for f in args.logs]
     sha = [{"sha256": m.group(1), "file": m.group(2)} for log in logs for m in SHA.finditer(log)]
     doc = {
@@ -83,9 +85,10 @@ def main(argv: list[str] | None = None) -> int:
         "run": args.run_dir.name,
         "config": (args.run_dir / "config.yaml").read_text() if (args.run_dir / "config.yaml").exists() else None,
         "calls": [call_summary(log) for log in logs],
-        "summary": json.loads((args.run_dir / "summary.json").read_text()),
+        "finished": summary.exists(),
+        "summary": json.loads(summary.read_text()) if summary.exists() else None,
         "eval": {f.stem: json.loads(f.read_text()) for f in sorted((args.run_dir / "eval").glob("*.json"))},
-        "curve": thinned_curve(args.run_dir / "metrics.jsonl") if (args.run_dir / "metrics.jsonl").exists() else [],
+        "curve": thinned_curve(args.run_dir / "metrics.jsonl"),
         "export_sha256": sha,
     }
     prov.write_record(doc, args.out)
