@@ -8,7 +8,7 @@ RUN_DIR is the run directory as it came back (`long_run.tgz` unpacked: config, m
 eval/), or, for a run that has not finished (a call cut it, or it is still to be resumed), a folder
 with the metrics.jsonl and config.yaml the call sent back: its summary is then null. The logs are each call's `log-long.txt`, in call order. The record keeps what each call
 did (the step it resumed from, where it stopped, its throughput lines), the run's summary and every
-`eval/*.json`, a thinned training curve, and the exported ONNX's sha256 where the log has one.
+evaluation's summary, a thinned training curve, and the exported ONNX's sha256 where the log has one.
 """
 
 from __future__ import annotations
@@ -57,6 +57,22 @@ def thinned_curve(metrics: Path, points: int = 50) -> list[dict]:
     return rows[::stride] + ([rows[-1]] if rows and (len(rows) - 1) % stride else [])
 
 
+def rate_between_rows(metrics: Path) -> dict | None:
+    """Steps per second of training between consecutive metrics rows (median and range): the figure when the calls
+    ran without a progress bar. The chunks that compiled (the first of each call) are the range's low end."""
+    rows = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
+    unit = next((u for u in ("env_steps", "optimizer_steps", "samples") if rows and u in rows[0]), None)
+    rates = sorted((b[unit] - a[unit]) / (b["wall_clock_s"] - a["wall_clock_s"]) for a, b in zip(rows, rows[1:])
+                   if unit and b.get(unit, 0) > a.get(unit, 0) and b.get("wall_clock_s", 0) > a.get("wall_clock_s", 0))
+    return {"unit": f"{unit}/s", "median": rates[len(rates) // 2], "min_max": [rates[0], rates[-1]]} if rates else None
+
+
+def evaluations(eval_dir: Path) -> dict:
+    """Each evaluation's summary, by its folder's name (the lane job writes eval/NAME/summary.json, the arm job eval/eval.json)."""
+    found = {f.stem: f for f in eval_dir.glob("*.json")} | {f.parent.name: f for f in eval_dir.glob("*/summary.json")}
+    return {name: json.loads(found[name].read_text()) for name in sorted(found)}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir", type=Path)
@@ -87,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
         "calls": [call_summary(log) for log in logs],
         "finished": summary.exists(),
         "summary": json.loads(summary.read_text()) if summary.exists() else None,
-        "eval": {f.stem: json.loads(f.read_text()) for f in sorted((args.run_dir / "eval").glob("*.json"))},
+        "eval": evaluations(args.run_dir / "eval"),
+        "rate_between_rows": rate_between_rows(args.run_dir / "metrics.jsonl"),
         "curve": thinned_curve(args.run_dir / "metrics.jsonl"),
         "export_sha256": sha,
     }

@@ -105,11 +105,17 @@ long)
   # saves a checkpoint; KILL 25 s later if a compile holds the signal off); the next call of this stage on the same warm machine (issued inside its idle window: /tmp
   # survives, the carried tree does not) resumes it. The call in which the run finishes runs each ";"-separated
   # LONG_EVALS set as `mjxlab eval RUN <set>` (e.g. "--generate 1000-1031 --no-video;--tracks carolo_alt --no-video").
-  # LONG_TAG names the run (a stale /tmp from another session is never resumed by mistake).
+  # LONG_TAG names the run (a stale /tmp from another session is never resumed by mistake). A finished run is not
+  # trained again: the call only runs LONG_EVALS (and the export).
   # Its record, from the run directory (long_run.tgz unpacked) and each call's log: benchmarks/gpu/record_long.py.
+  # LONG_FROM: a long_run.tgz an earlier session brought back (carried in the tree), unpacked as the run (same LONG_TAG) when this
+  # machine has none: an unfinished run is resumed, a finished one only evaluated
   base=/tmp/long-${LONG_TAG:?LONG_TAG names the run}
+  if [ -n "${LONG_FROM:-}" ] && [ ! -d $base ]; then mkdir -p $base && tar xzf $LONG_FROM -C $base || exit 1; fi
   r=$(ls -d $base/*/ 2>/dev/null | head -1)
-  if [ -n "$r" ]; then
+  if [ -n "$r" ] && [ -f $r/summary.json ]; then
+    echo "finished: $r (evaluating only)" | log
+  elif [ -n "$r" ]; then
     echo "resuming $r" | log
     timeout -s INT -k 25 ${LONG_S:-540} mjxlab train --resume $r 2>&1 | log
   else
@@ -118,9 +124,7 @@ long)
     r=$(ls -d $base/*/ 2>/dev/null | head -1)
   fi
   if [ -n "$r" ]; then
-    if [ ! -f $r/summary.json ]; then
-      cp $r/metrics.jsonl $r/config.yaml $OUT/ 2>/dev/null
-    else
+    if [ -f $r/summary.json ]; then
       IFS=';' read -ra evals <<< "${LONG_EVALS:-}"
       for e in "${evals[@]}"; do timeout ${EVAL_S:-120} mjxlab eval $r $e 2>&1 | log; done
       if [ -n "${LONG_EXPORT:-}" ]; then
@@ -132,8 +136,15 @@ long)
         for p in $(ls $base/parts | head -3); do cp $base/parts/$p $OUT/; done
         [ -d $r/episodes ] && tar czf $OUT/episodes_sample.tgz -C $r $(cd $r && ls -d episodes/* | tail -n ${EPISODES_BACK:-4})
       fi
-      tar czf $OUT/long_run.tgz --exclude=checkpoints --exclude=episodes --exclude=parts --exclude='*.onnx' -C $base .
     fi
+    # finished or not, the run comes back, with its newest and best checkpoints when they are small (<= CKPT_MB):
+    # a later session resumes or evaluates it with LONG_FROM when this machine is gone
+    name=$(basename $r); latest=$(ls $r/checkpoints 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1)
+    tar cf /tmp/long_run.tar --exclude=checkpoints --exclude=episodes --exclude=parts --exclude='*.onnx' -C $base . || exit 1
+    if [ -n "$latest" ] && [ "$(du -smc $r/checkpoints/$latest $r/checkpoints/best 2>/dev/null | tail -1 | cut -f1)" -le ${CKPT_MB:-12} ]; then
+      tar rf /tmp/long_run.tar -C $base ./$name/checkpoints/$latest $([ -d $r/checkpoints/best ] && echo ./$name/checkpoints/best)
+    fi
+    gzip -c /tmp/long_run.tar > $OUT/long_run.tgz && rm /tmp/long_run.tar
   fi
   ;;
 long-parts)
