@@ -1,13 +1,16 @@
-"""The host loop's promise under a hard kill: training that finished is on disk before the
-(possibly long) final evaluation starts, so a run killed during it resumes with nothing to redo."""
+"""The host loop's promises under a kill: training that finished is on disk before the (possibly
+long) final evaluation starts, so a run killed during it resumes with nothing to redo; and a
+resumed run's metrics say where it resumed."""
 
 from dataclasses import dataclass
 
 import numpy as np
+import pytest
 
 from mjxlab.run.checkpoint import Checkpointer
 from mjxlab.run.loop import LoopConfig, Trainable, checkpoint_dir, run_loop
-from mjxlab.run.rundir import RunDir
+from mjxlab.run import plots
+from mjxlab.run.rundir import RunDir, read_jsonl
 
 
 @dataclass
@@ -44,3 +47,24 @@ def test_the_last_chunk_is_checkpointed_before_the_final_evaluation_runs(tmp_pat
     # resumed after that kill: nothing left to train, the final state is evaluated once
     _, again = run_loop(counting_trainable(), loop, run, evaluate, resume=True)
     assert again["env_steps"] == 30 and again["eval/score"] == 30.0
+
+
+def test_a_resumed_run_marks_where_its_training_episodes_start_afresh(tmp_path):
+    run = RunDir.create(tmp_path, "loop", NoConfig())
+    loop = LoopConfig(eval_every_chunks=0, checkpoint_every_chunks=1, progress_bar=False)
+    killed = counting_trainable(total=50)
+    inner = killed.chunk
+
+    def chunk(s):
+        if int(s["n"]) == 20:
+            raise KeyboardInterrupt  # Ctrl-C during the third chunk
+        return inner(s)
+
+    with pytest.raises(KeyboardInterrupt):
+        run_loop(killed._replace(chunk=chunk), loop, run, None)
+    run_loop(counting_trainable(total=50), loop, run, None, resume=True)
+    rows = read_jsonl(run.metrics_file)
+    assert [r["env_steps"] for r in rows] == [10, 20, 30, 40, 50]
+    # only the first row after the resume says so, with the checkpoint's step; the plot draws its line there
+    assert [r.get("resumed_from") for r in rows] == [None, None, 20, None, None]
+    assert plots._resumes(rows, "env_steps") == [20]

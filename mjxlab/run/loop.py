@@ -187,7 +187,7 @@ def run_loop(
     elif resume and parallel.is_primary():
         run.truncate_metrics(unit, after=start - 1, phase=t.phase)  # stopped before its first checkpoint: start over, rows too
     best = best_keeper.meta().get("best_value") if best_keeper is not None else None
-    step = t.steps(state)  # the host's count, read once per chunk
+    step = start_step = t.steps(state)  # the host's count, read once per chunk
     logger = MetricsLogger(run, step_unit=unit, enabled=parallel.is_primary())
     total_chunks = -(-(t.total_steps - start) // t.chunk_steps)
     done_chunks = -(-(step - start) // t.chunk_steps)
@@ -236,6 +236,10 @@ def run_loop(
                 )
             state, step = new_state, t.steps(new_state)
             row = {**tagged, **_row_of(metrics), **t.counters(state), "wall_clock_s": wall_clock()}
+            if restored and chunk_index == done_chunks:
+                # the env batch is not checkpointed: after a resume the training episodes start afresh, and the
+                # first to end are the short ones (departures), so train/... reads low until full episodes end again
+                row["resumed_from"] = start_step
             out_of_time = bool(loop.time_limit_s) and wall_clock() >= loop.time_limit_s
             is_last = step >= t.total_steps or out_of_time
             # saved before the evaluation: a long final evaluation cut by a hard kill loses no training

@@ -39,6 +39,11 @@ def _series(rows: list[dict], key: str, x_key: str):
     return np.asarray(pts).T if pts else (np.array([]), np.array([]))
 
 
+def _resumes(rows: list[dict], x_key: str) -> list[float]:
+    """Where the run was resumed, on the x axis `x_key` (the previous row's value: the checkpoint's)."""
+    return [prev[x_key] for prev, row in zip(rows, rows[1:]) if "resumed_from" in row and isinstance(prev.get(x_key), (int, float))]
+
+
 def subplots(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float] | None = None, **kwargs: Any):
     """`(fig, axes)` like `plt.subplots`, on a standalone `Figure` (no pyplot, no backend switch).
 
@@ -74,6 +79,9 @@ def learning_curves(run: RunDir | Path, out: Path | None = None) -> list[Path]:
             x, y = _series(rows, eval_key, x_name)
             if len(x):
                 ax.plot(x, y, "o", color="tab:red", ms=5, label=f"{eval_key} (deterministic evaluation)")
+            for i, x_resumed in enumerate(_resumes(rows, x_name)):
+                ax.axvline(x_resumed, color="grey", ls="--", lw=0.9,
+                           label=None if i else "resumed: training episodes start afresh, the short ones end first")
             ax.set_xlabel(x_label)
             ax.set_ylabel(title)
             if "reward" not in title:
