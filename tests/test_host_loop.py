@@ -2,6 +2,7 @@
 long) final evaluation starts, so a run killed during it resumes with nothing to redo; and a
 resumed run's metrics say where it resumed."""
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,3 +69,24 @@ def test_a_resumed_run_marks_where_its_training_episodes_start_afresh(tmp_path):
     # only the first row after the resume says so, with the checkpoint's step; the plot draws its line there
     assert [r.get("resumed_from") for r in rows] == [None, None, 20, None, None]
     assert plots._resumes(rows, "env_steps") == [20]
+
+
+def test_a_run_stopped_by_its_time_limit_resumes_with_nothing_to_train(tmp_path):
+    run = RunDir.create(tmp_path, "loop", NoConfig())
+    loop = LoopConfig(eval_every_chunks=0, checkpoint_every_chunks=100, progress_bar=False, time_limit_s=0.05)
+    chunks = []
+    slow = counting_trainable(total=50)
+    inner = slow.chunk
+
+    def chunk(s):
+        chunks.append(int(s["n"]))
+        time.sleep(0.1)  # past the limit after the first chunk
+        return inner(s)
+
+    evaluate = lambda state, chunk_index: {"eval/score": float(state["n"])}  # noqa: E731
+    _, summary = run_loop(slow._replace(chunk=chunk), loop, run, evaluate)
+    assert summary["env_steps"] == 10 and summary["stopped_at_time_limit_s"] == 0.05 and chunks == [0]
+    _, again = run_loop(slow._replace(chunk=chunk), loop, run, evaluate, resume=True)
+    # the limit counts the run's wall clock, not the call's: nothing more is trained, the last state is evaluated
+    assert chunks == [0] and again["env_steps"] == 10 and again["eval/score"] == 10.0
+    assert again["stopped_at_time_limit_s"] == 0.05

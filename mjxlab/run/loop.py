@@ -50,7 +50,9 @@ class LoopConfig:
     max_to_keep: int = 3
     progress_bar: bool = True  # a bar on a terminal, a line every progress_every_s otherwise; false: quiet
     progress_every_s: float = 30.0
-    time_limit_s: float = 0.0  # stop (eval, checkpoint, plots as at the end) after the chunk that passes it; 0: none
+    # stop (eval, checkpoint, plots as at the end) after the chunk that passes it; 0: none. It counts the run's wall
+    # clock across resumes: a run it stopped resumes with nothing to train (raise it in RUN/config.yaml to go on)
+    time_limit_s: float = 0.0
     # keep the checkpoint of the best evaluation in checkpoints/best (`--checkpoint best`); "" = none
     best_metric: str = ""
     best_mode: str = "max"  # max | min
@@ -164,8 +166,9 @@ def run_loop(
 
     `evaluate(state, chunk_index) -> metrics` runs on the host between chunks (it may jit):
     before the first chunk (chunk_index -1, every curve's baseline), every
-    `loop.eval_every_chunks` chunks and after the last. A resumed run that had finished trains
-    nothing and evaluates its final state once, into the summary.
+    `loop.eval_every_chunks` chunks and after the last. A resumed run that had finished (its
+    steps, or its `loop.time_limit_s` of wall clock) trains nothing and evaluates its final state
+    once, into the summary.
     """
     t = trainable
     unit, label = t.step_unit, t.phase or "train"
@@ -223,7 +226,12 @@ def run_loop(
             keep_if_best(row)
             progress.latest_eval = _eval_text(row, loop.best_metric) + " (untrained)"
         chunk_index = done_chunks
-        while step < t.total_steps:
+        # the time limit counts the run's whole wall clock, resumes included: a run it stopped trains no further
+        limit_reached_before = restored and bool(loop.time_limit_s) and wall_offset >= loop.time_limit_s
+        if limit_reached_before and step < t.total_steps:
+            print(f"{label}: stopped at its time limit of {loop.time_limit_s:.0f} s before ({wall_offset:.0f} s trained); "
+                  f"nothing to train, the last checkpoint is evaluated")
+        while step < t.total_steps and not limit_reached_before:
             new_state, metrics = t.chunk(state)
             metrics = jax.tree.map(np.asarray, metrics)
             bad = t.nonfinite(metrics)
@@ -258,6 +266,8 @@ def run_loop(
                 break
         if not summary:  # finished before: nothing trained, the final state evaluated once
             summary = {unit: step, **tagged, **t.counters(state), **(evaluate(state, total_chunks - 1) if evaluate else {})}
+            if limit_reached_before:
+                summary["stopped_at_time_limit_s"] = loop.time_limit_s
     except KeyboardInterrupt:
         save("interrupted")
         print(f"\ninterrupted: checkpoint saved at {unit} {step:,}; resume with `mjxlab train --resume {run.path}`")
