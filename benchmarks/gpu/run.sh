@@ -137,12 +137,15 @@ long)
         [ -d $r/episodes ] && tar czf $OUT/episodes_sample.tgz -C $r $(cd $r && ls -d episodes/* | tail -n ${EPISODES_BACK:-4})
       fi
     fi
-    # finished or not, the run comes back, with its newest and best checkpoints when they are small (<= CKPT_MB):
-    # a later session resumes or evaluates it with LONG_FROM when this machine is gone
+    # finished or not, the run comes back, with its newest checkpoint (and the best, if both fit) when small
+    # (<= CKPT_MB: carried back with LONG_FROM it shares the 64 MiB carry with .whl's ~55 MB): a later session
+    # resumes or evaluates it with LONG_FROM when this machine is gone
     name=$(basename $r); latest=$(ls $r/checkpoints 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -1)
     tar cf /tmp/long_run.tar --exclude=checkpoints --exclude=episodes --exclude=parts --exclude='*.onnx' -C $base . || exit 1
-    if [ -n "$latest" ] && [ "$(du -smc $r/checkpoints/$latest $r/checkpoints/best 2>/dev/null | tail -1 | cut -f1)" -le ${CKPT_MB:-12} ]; then
-      tar rf /tmp/long_run.tar -C $base ./$name/checkpoints/$latest $([ -d $r/checkpoints/best ] && echo ./$name/checkpoints/best)
+    mb() { du -smc "$@" 2>/dev/null | tail -1 | cut -f1; }
+    if [ -n "$latest" ] && [ "$(mb $r/checkpoints/$latest)" -le ${CKPT_MB:-7} ]; then
+      best=$([ -d $r/checkpoints/best ] && [ "$(mb $r/checkpoints/$latest $r/checkpoints/best)" -le ${CKPT_MB:-7} ] && echo ./$name/checkpoints/best)
+      tar rf /tmp/long_run.tar -C $base ./$name/checkpoints/$latest $best
     fi
     gzip -c /tmp/long_run.tar > $OUT/long_run.tgz && rm /tmp/long_run.tar
   fi
