@@ -7,7 +7,8 @@ as before the distribution existed.
     env:
       tracks:
         files: [carolo_default, my_course.json]      # track files, or names of shipped tracks
-        generate: {count: 64, first_seed: 0}          # course_gen seeds 0..63 (max_lap_m: redraw longer laps)
+        generate: {count: 64, first_seed: 0}          # course_gen seeds 0..63 (max_lap_m: redraw longer laps;
+                                                      # min_inner_radius_mm: tighter curves than the rule's 1000)
 
 A set resolves to a tuple of `CourseSpec`s (hashable: the env cache's key). `mjxlab eval RUN
 --tracks FILE... | --generate 1000-1031` builds specs the same way; `training_seeds` reads which
@@ -53,6 +54,9 @@ class CourseGenerator:
     count: int = 0
     first_seed: int = 0
     max_lap_m: float = 0.0  # redraw courses whose lap is longer (0: no limit)
+    # the tightest curve's inner road edge: the Carolo-Cup rule's 1000 mm by default; lower it to train for
+    # tracks that break the rule (the shipped seed tracks' curves have a ~500 mm centre radius: ~100 mm inner edge)
+    min_inner_radius_mm: float = course_gen.MIN_INNER_RADIUS_MM
 
     @property
     def seeds(self) -> tuple[int, ...]:
@@ -78,6 +82,7 @@ class CourseSpec:
     file: str = ""
     seed: int | None = None
     max_lap_m: float = 0.0
+    min_inner_radius_mm: float = course_gen.MIN_INNER_RADIUS_MM
 
     @property
     def name(self) -> str:
@@ -86,7 +91,8 @@ class CourseSpec:
     def load(self) -> Track:
         if self.seed is None:
             return Track.load(self.file)
-        rules = course_gen.CourseRules(max_lap_mm=1000.0 * self.max_lap_m if self.max_lap_m > 0 else None)
+        rules = course_gen.CourseRules(min_inner_radius=self.min_inner_radius_mm,
+                                       max_lap_mm=1000.0 * self.max_lap_m if self.max_lap_m > 0 else None)
         track = course_gen.generate_course(self.seed, name=self.name, rules=rules).track
         track.source = f"generated:{self.seed}"
         return track
@@ -138,8 +144,16 @@ def course_specs(track: str, tracks: TrackSet) -> tuple[CourseSpec, ...]:
     gen = tracks.generate
     if gen.count < 0 or gen.max_lap_m < 0:
         raise ConfigError(f"env.tracks.generate: count ({gen.count}) and max_lap_m ({gen.max_lap_m}) must be >= 0")
+    if not gen.min_inner_radius_mm > 0:
+        raise ConfigError(f"env.tracks.generate.min_inner_radius_mm={gen.min_inner_radius_mm}: the inner road edge's "
+                          f"tightest radius must be > 0 mm (the Carolo-Cup rule: {course_gen.MIN_INNER_RADIUS_MM:.0f})")
     files = tuple(CourseSpec(file=str(resolve_track(f, "env.tracks.files"))) for f in tracks.files)
-    return files + tuple(CourseSpec(seed=s, max_lap_m=gen.max_lap_m) for s in gen.seeds)
+    return files + generated_specs(gen.seeds, gen)
+
+
+def generated_specs(seeds: tuple[int, ...], gen: CourseGenerator) -> tuple[CourseSpec, ...]:
+    """The generated courses of `seeds`, drawn under `gen`'s rules (a run's held-out courses: its training rules)."""
+    return tuple(CourseSpec(seed=s, max_lap_m=gen.max_lap_m, min_inner_radius_mm=gen.min_inner_radius_mm) for s in seeds)
 
 
 def parse_seeds(text: str, key: str = "--generate") -> tuple[int, ...]:
@@ -154,16 +168,17 @@ def parse_seeds(text: str, key: str = "--generate") -> tuple[int, ...]:
     return tuple(seeds)
 
 
-def held_out_specs(files: tuple[str, ...], generate: str, trained: set[int], max_lap_m: float = 0.0) -> tuple[CourseSpec, ...]:
-    """Evaluation courses from `--tracks` and `--generate`; a seed the run trained on is refused by name."""
+def held_out_specs(files: tuple[str, ...], generate: str, trained: set[int],
+                   gen: CourseGenerator = CourseGenerator()) -> tuple[CourseSpec, ...]:
+    """Evaluation courses from `--tracks` and `--generate` (drawn under `gen`'s rules, the run's); a seed the run
+    trained on is refused by name."""
     seeds = parse_seeds(generate) if generate else ()
     seen = sorted(set(seeds) & trained)
     if seen:
         shown = ", ".join(map(str, seen[:8])) + (f" and {len(seen) - 8} more" if len(seen) > 8 else "")
         raise ConfigError(f"--generate {generate}: the run trained on seed(s) {shown}; pick seeds outside "
                           f"{seed_ranges(sorted(trained))} (held-out courses, e.g. 1000-1031)")
-    return (tuple(CourseSpec(file=str(resolve_track(f, "--tracks"))) for f in files)
-            + tuple(CourseSpec(seed=s, max_lap_m=max_lap_m) for s in seeds))
+    return tuple(CourseSpec(file=str(resolve_track(f, "--tracks"))) for f in files) + generated_specs(seeds, gen)
 
 
 def seed_ranges(seeds: list[int]) -> str:
@@ -202,12 +217,13 @@ def course_record(specs: tuple[CourseSpec, ...], tracks: list[Track]) -> dict:
     for spec, track in zip(specs, tracks):
         digest = hashlib.sha256(json.dumps(track.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
         courses.append({"name": spec.name, "file": spec.file or None, "seed": spec.seed, "max_lap_m": spec.max_lap_m,
+                        "min_inner_radius_mm": spec.min_inner_radius_mm if spec.seed is not None else None,
                         "lane_length_m": {k: round(v / 1000, 3) for k, v in lane_lengths_mm(track).items()}, "sha256": digest})
     seeds = sorted(s.seed for s in specs if s.seed is not None)
     return {"count": len(courses), "generated_seeds": seed_ranges(seeds) if seeds else "", "courses": courses}
 
 
-__all__ = ["CourseGenerator", "CourseSpec", "TrackSet", "build_worlds", "course_record", "courses_label", "course_specs", "held_out_specs", "lap_step_cap",
+__all__ = ["CourseGenerator", "CourseSpec", "TrackSet", "build_worlds", "course_record", "courses_label", "course_specs", "generated_specs", "held_out_specs", "lap_step_cap",
            "lane_lengths_mm", "parse_seeds", "resolve_track", "seed_ranges", "training_seeds", "COURSES_FILE", "LAP_MARGIN"]
 
 

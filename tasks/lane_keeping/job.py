@@ -102,7 +102,7 @@ def evaluation_courses(run: RunDir, cfg: Config, request: EvalRequest) -> tuple[
         if request.track:
             raise config_lib.ConfigError("eval takes --track (one track) or --tracks/--generate (held-out courses), not both")
         trained = courses_lib.training_seeds(run.path, cfg.env.tracks)
-        return courses_lib.held_out_specs(tuple(request.tracks), request.generate, trained, cfg.env.tracks.generate.max_lap_m)
+        return courses_lib.held_out_specs(tuple(request.tracks), request.generate, trained, cfg.env.tracks.generate)
     return None if request.track else training_eval_courses(cfg)
 
 

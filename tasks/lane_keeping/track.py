@@ -101,11 +101,16 @@ def main(argv=None) -> None:
                     help="eight: the rounded-rectangle figure eight the shipped tracks come from (carolo_alt is --seed 7); "
                          "varied: course_gen's courses (any crossing angle and heading, hairpins, S-bends, zebras)")
     ap.add_argument("--max-lap-m", type=float, default=None, help="varied: redraw courses whose lap is longer")
+    ap.add_argument("--min-inner-radius-mm", type=float, default=course_gen.MIN_INNER_RADIUS_MM,
+                    help="varied: the tightest curve's inner road edge (default: the Carolo-Cup rule's 1000)")
     ap.add_argument("--gallery", type=int, default=None, metavar="N",
                     help="draw N varied courses (seeds from --seed, default 0) into --out (a PNG) instead")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
-    rules = course_gen.CourseRules(max_lap_mm=None if args.max_lap_m is None else 1000.0 * args.max_lap_m)
+    if not args.min_inner_radius_mm > 0:
+        ap.error(f"--min-inner-radius-mm {args.min_inner_radius_mm:g}: must be > 0")
+    rules = course_gen.CourseRules(min_inner_radius=args.min_inner_radius_mm,
+                                   max_lap_mm=None if args.max_lap_m is None else 1000.0 * args.max_lap_m)
     if args.gallery is not None:
         first = args.seed or 0
         course_gen.draw_gallery(range(first, first + args.gallery), args.out, rules=rules)

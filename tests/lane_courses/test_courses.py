@@ -17,6 +17,7 @@ from mjxlab import jobs
 from mjxlab.errors import ConfigError
 from mjxlab.envs import wrap_for_training
 from mjxlab.run.rundir import RunDir
+from mjxlab.tasks.lane_keeping import course_gen
 from mjxlab.tasks.lane_keeping import courses as courses_lib
 from mjxlab.tasks.lane_keeping import evaluate as eval_lib
 from mjxlab.tasks.lane_keeping import job
@@ -71,6 +72,23 @@ def test_seed_ranges_and_refusal_of_trained_seeds(tmp_path):
     held_out = job.evaluation_courses(run, cfg, dataclasses.replace(request, generate="2000-2001"))
     assert [s.name for s in held_out] == ["carolo_alt", "gen2000", "gen2001"]
     assert courses_lib.courses_label(held_out) == "carolo_alt+gen2000-2001"
+
+
+def test_curves_tighter_than_the_rule_are_one_key_and_held_out_courses_are_drawn_the_same_way(tmp_path):
+    cfg = config_lib.build(job.Config, {"task": "lane_keeping"},
+                           ["env.tracks.generate.count=2", "env.tracks.generate.min_inner_radius_mm=150"])
+    specs = courses_lib.course_specs(cfg.env.track, cfg.env.tracks)
+    tracks = [spec.load() for spec in specs]
+    for track in tracks:  # each breaks the Carolo-Cup rule and passes the run's own
+        assert any("below the minimum" in p for p in course_gen.check_course(track, course_gen.CourseRules()))
+        assert course_gen.check_course(track, course_gen.CourseRules(min_inner_radius=150.0)) == []
+    assert [c["min_inner_radius_mm"] for c in courses_lib.course_record(specs, tracks)["courses"]] == [150.0, 150.0]
+    run = RunDir.create(tmp_path, "tight", cfg)
+    request = jobs.build_request(job.EvalRequest, ["--generate", "1000-1001", "--tracks", "carolo_alt"], "lane_keeping eval")
+    held_out = job.evaluation_courses(run, cfg, request)
+    assert [s.min_inner_radius_mm for s in held_out if s.seed is not None] == [150.0, 150.0]
+    with pytest.raises(ConfigError, match=r"env.tracks.generate.min_inner_radius_mm=0.0: .* must be > 0 mm"):
+        courses_lib.course_specs("default", TrackSet(generate=CourseGenerator(count=1, min_inner_radius_mm=0.0)))
 
 
 def test_lap_step_cap_fits_a_lap_and_keeps_1500_on_shipped_tracks():
