@@ -5,9 +5,9 @@
         [--note TEXT] --out benchmarks/results/NAME.json
 
 RUN_DIR is the run directory as it came back (`long_run.tgz` unpacked: config, metrics, summary,
-eval/), or, for a run that has not finished (a call cut it, or it is still to be resumed), a folder
-with the metrics.jsonl and config.yaml the call sent back: its summary is then null. The logs are each call's `log-long.txt`, in call order. The record keeps what each call
-did (the step it resumed from, where it stopped, its throughput lines), the run's summary and every
+eval/); a run that has not finished (a call cut it, or it is still to be resumed) is recorded with
+a null summary. The logs are each call's `log-long.txt`, in call order. The record keeps what each
+call did (the step it resumed from, where it stopped, its throughput lines), the run's summary and every
 evaluation's summary, a thinned training curve, and the exported ONNX's sha256 where the log has one.
 """
 
@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from mjxlab.run import provenance as prov
+from mjxlab.run.rundir import read_jsonl
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -51,16 +52,14 @@ def run_started(name: str) -> str | None:
     return "{}-{}-{}T{}:{}:{}+00:00".format(*m.groups()) if m else None
 
 
-def thinned_curve(metrics: Path, points: int = 50) -> list[dict]:
-    rows = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
+def thinned_curve(rows: list[dict], points: int = 50) -> list[dict]:
     stride = max(1, len(rows) // points)
     return rows[::stride] + ([rows[-1]] if rows and (len(rows) - 1) % stride else [])
 
 
-def rate_between_rows(metrics: Path) -> dict | None:
+def rate_between_rows(rows: list[dict]) -> dict | None:
     """Steps per second of training between consecutive metrics rows (median and range): the figure when the calls
     ran without a progress bar. The chunks that compiled (the first of each call) are the range's low end."""
-    rows = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
     unit = next((u for u in ("env_steps", "optimizer_steps", "samples") if rows and u in rows[0]), None)
     rates = sorted((b[unit] - a[unit]) / (b["wall_clock_s"] - a["wall_clock_s"]) for a, b in zip(rows, rows[1:])
                    if unit and b.get(unit, 0) > a.get(unit, 0) and b.get("wall_clock_s", 0) > a.get("wall_clock_s", 0))
@@ -68,7 +67,7 @@ def rate_between_rows(metrics: Path) -> dict | None:
 
 
 def evaluations(eval_dir: Path) -> dict:
-    """Each evaluation's summary, by its folder's name (the lane job writes eval/NAME/summary.json, the arm job eval/eval.json)."""
+    """Each evaluation's summary by name (the lane job writes eval/NAME/summary.json, the arm job eval/eval.json)."""
     found = {f.stem: f for f in eval_dir.glob("*.json")} | {f.parent.name: f for f in eval_dir.glob("*/summary.json")}
     return {name: json.loads(found[name].read_text()) for name in sorted(found)}
 
@@ -88,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         sys.exit(f"record_long: missing {', '.join(missing)} (unpack long_run.tgz into RUN_DIR; pass each call's files)")
     summary = args.run_dir / "summary.json"
+    rows = read_jsonl(args.run_dir / "metrics.jsonl")  # a call cut mid-write leaves a torn last line: skipped
     logs = [f.read_text() for f in args.logs]
     sha = [{"sha256": m.group(1), "file": m.group(2)} for log in logs for m in SHA.finditer(log)]
     doc = {
@@ -104,8 +104,8 @@ def main(argv: list[str] | None = None) -> int:
         "finished": summary.exists(),
         "summary": json.loads(summary.read_text()) if summary.exists() else None,
         "eval": evaluations(args.run_dir / "eval"),
-        "rate_between_rows": rate_between_rows(args.run_dir / "metrics.jsonl"),
-        "curve": thinned_curve(args.run_dir / "metrics.jsonl"),
+        "rate_between_rows": rate_between_rows(rows),
+        "curve": thinned_curve(rows),
         "export_sha256": sha,
     }
     prov.write_record(doc, args.out)
