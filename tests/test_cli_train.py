@@ -184,7 +184,8 @@ def test_kill_then_resume_continues_from_the_last_checkpoint(tmp_path):
     last_ckpt = max(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())  # env steps
     last_update = last_ckpt // 64
     before = [r["update"] for r in read_jsonl(run / "metrics.jsonl") if r["env_steps"] <= last_ckpt]
-    assert last_update < 20 and before == list(range(2, last_update + 1, 2))
+    # the kill may fall between the last checkpoint and its metrics row: the resume puts that row back
+    assert last_update < 20 and before in (list(range(2, last_update + 1, 2)), list(range(2, last_update - 1, 2)))
     out = mjxlab("train", "--resume", str(run), cwd=tmp_path)
     assert "resumed from" in out.stdout and f"at env_steps {last_ckpt} (update {last_update})" in out.stdout
     updates = [r["update"] for r in read_jsonl(run / "metrics.jsonl")]

@@ -90,3 +90,26 @@ def test_a_run_stopped_by_its_time_limit_resumes_with_nothing_to_train(tmp_path)
     # the limit counts the run's wall clock, not the call's: nothing more is trained, the last state is evaluated
     assert chunks == [0] and again["env_steps"] == 10 and again["eval/score"] == 10.0
     assert again["stopped_at_time_limit_s"] == 0.05
+
+
+def test_a_kill_between_a_checkpoint_and_its_metrics_row_loses_no_row(tmp_path, monkeypatch):
+    from mjxlab.run.rundir import MetricsLogger
+
+    run = RunDir.create(tmp_path, "loop", NoConfig())
+    loop = LoopConfig(eval_every_chunks=0, checkpoint_every_chunks=1, progress_bar=False)
+    write_row = MetricsLogger.log
+
+    def killed_at_20(self, step, metrics):
+        if step == 20:
+            raise SystemExit("killed")  # the checkpoint at 20 is on disk, its row is not
+        write_row(self, step, metrics)
+
+    monkeypatch.setattr(MetricsLogger, "log", killed_at_20)
+    with pytest.raises(SystemExit):
+        run_loop(counting_trainable(total=40), loop, run, None)
+    assert [r["env_steps"] for r in read_jsonl(run.metrics_file)] == [10]
+    monkeypatch.setattr(MetricsLogger, "log", write_row)
+    run_loop(counting_trainable(total=40), loop, run, None, resume=True)
+    rows = read_jsonl(run.metrics_file)
+    assert [r["env_steps"] for r in rows] == [10, 20, 30, 40]
+    assert rows[1]["loss"] == 1.0  # the row the kill cut off, with what the chunk measured

@@ -192,6 +192,8 @@ def run_loop(
     best = best_keeper.meta().get("best_value") if best_keeper is not None else None
     step = start_step = t.steps(state)  # the host's count, read once per chunk
     logger = MetricsLogger(run, step_unit=unit, enabled=parallel.is_primary())
+    if restored and "row" in ckpt_meta and not any(r.get(unit) == step and r.get("phase", "") == t.phase for r in run.read_metrics()):
+        logger.log(step, ckpt_meta["row"])  # killed between the checkpoint and its row: the row is put back
     total_chunks = -(-(t.total_steps - start) // t.chunk_steps)
     done_chunks = -(-(step - start) // t.chunk_steps)
     progress = Progress(label, unit, start, t.total_steps, loop.progress_bar and step < t.total_steps, loop.progress_every_s, now=step)
@@ -203,10 +205,12 @@ def run_loop(
     def wall_clock() -> float:
         return wall_offset + time.time() - started
 
-    def save(reason: str) -> None:
+    def save(reason: str, row: dict | None = None) -> None:
         nonlocal last_saved
         if last_saved != step:
-            checkpointer.save(step, t.checkpoint_tree(state), {"reason": reason, unit: step, "wall_clock_s": wall_clock(), **(meta or {})})
+            # the chunk's row goes with its checkpoint: a kill before the row reaches metrics.jsonl loses nothing
+            checkpointer.save(step, t.checkpoint_tree(state), {"reason": reason, unit: step, "wall_clock_s": wall_clock(),
+                                                               **({"row": row} if row else {}), **(meta or {})})
             last_saved = step
 
     def keep_if_best(row: dict) -> None:
@@ -252,7 +256,7 @@ def run_loop(
             is_last = step >= t.total_steps or out_of_time
             # saved before the evaluation: a long final evaluation cut by a hard kill loses no training
             if is_last or (chunk_index + 1) % loop.checkpoint_every_chunks == 0:
-                save("final" if is_last else "periodic")
+                save("final" if is_last else "periodic", row)
             if evaluate is not None and (is_last or (loop.eval_every_chunks and (chunk_index + 1) % loop.eval_every_chunks == 0)):
                 row.update(evaluate(state, chunk_index))
                 keep_if_best(row)
