@@ -2,9 +2,13 @@
 RGB-D-segmentation cameras (the analytic ray-cast renderer), batched under one jit.
 
     python benchmarks/tabletop/scene_throughput.py [--batch 4096] [--size 128] [--settle 60] [--profile] [--solvers 100/50 8/8]
+        [--part all|settle|render]
 
 `--solvers`: MJX solver caps (iterations/line-search iterations) of the settle steps, one row each;
 8/8 and 4/4 settle to the same positions and support relation (benchmarks/results/tabletop_solver_caps_cpu.json).
+`--part settle` / `--part render` times one half alone (render: the three cameras on the sampled,
+unsettled objects). Each row has the compiled program's scratch memory per scene (XLA's memory
+analysis), which says how large a batch fits before one is tried.
 
 Goal (issue 4): >= 10,000 labelled scenes/s on one H100.
 """
@@ -21,7 +25,18 @@ import jax
 sys.path.insert(0, str(Path(__file__).parent))
 from _record import profile, save  # noqa: E402
 
-from mjxlab.tasks.tabletop import scenes  # noqa: E402
+from mjxlab.tasks.tabletop import render, scenes  # noqa: E402
+
+
+def part_of_labeller(part: str, cfg: scenes.SceneConfig, size: int):
+    """key -> the work of `part`: the whole labelled scene, its settle, or its three cameras."""
+    if part == "all":
+        return scenes.make_labeller(cfg, size, size)
+    if part == "settle":
+        settle = scenes.make_settle(cfg)
+        return lambda key: settle(scenes.sample_objects(key, cfg))
+    cams = [render.named_camera(n, size, size) for n in render.NAMED_CAMERAS]
+    return lambda key: scenes.render_views(scenes.sample_objects(key, cfg), cams)
 
 
 def main(argv=None):
@@ -33,21 +48,26 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--profile", action="store_true", help="trace one more batch of the last solver (jax.profiler): where its time goes")
     ap.add_argument("--solvers", nargs="+", default=["100/50"], help="iterations/ls_iterations caps of the settle's MJX solver")
+    ap.add_argument("--part", choices=("all", "settle", "render"), default="all", help="time the whole labeller or one half of it")
     a = ap.parse_args(argv)
     figures = {"batch": a.batch, "image_size": a.size, "cameras": 3, "settle_steps": a.settle, "max_objects": a.max_objects,
-               "goal_scenes_per_s": 10000, "rows": []}
+               "part": a.part, "goal_scenes_per_s": 10000, "rows": []}
     for solver in a.solvers:
         iterations, ls_iterations = (int(v) for v in solver.split("/"))
         cfg = scenes.SceneConfig(max_objects=a.max_objects, settle_steps=a.settle, solver_iterations=iterations, solver_ls_iterations=ls_iterations)
-        label = jax.jit(jax.vmap(scenes.make_labeller(cfg, a.size, a.size)))
         keys = jax.random.split(jax.random.PRNGKey(0), a.batch)
-        t0 = time.perf_counter(); jax.block_until_ready(label(keys)); compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        label = jax.jit(jax.vmap(part_of_labeller(a.part, cfg, a.size))).lower(keys).compile()
+        memory = label.memory_analysis()
+        jax.block_until_ready(label(keys)); compile_s = time.perf_counter() - t0
         times = []
         for r in range(a.repeats):
             keys = jax.random.split(jax.random.PRNGKey(r + 1), a.batch)
             t0 = time.perf_counter(); jax.block_until_ready(label(keys)); times.append(time.perf_counter() - t0)
         best = min(times)
-        figures["rows"].append({"solver": solver, "compile_s": compile_s, "batch_s": best, "scenes_per_s": a.batch / best})
+        figures["rows"].append({"solver": solver, "compile_s": compile_s, "batch_s": best, "scenes_per_s": a.batch / best,
+                                "scratch_mb_per_scene": memory.temp_size_in_bytes / a.batch / 1e6 if memory else None,
+                                "output_mb_per_scene": memory.output_size_in_bytes / a.batch / 1e6 if memory else None})
         save("tabletop_scene_throughput", figures)  # after every solver: a cut run keeps what it measured
     if a.profile:
         keys = jax.random.split(jax.random.PRNGKey(a.repeats + 1), a.batch)

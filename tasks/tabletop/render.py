@@ -147,19 +147,26 @@ def _checker(p):
 
 
 def cast(objects, o, d, table_z: float = 0.0):
-    """Ray-cast one ray against the table plane and all existing objects: (t, seg, rgb)."""
-    t_obj, n_obj = jax.vmap(ray_primitive, in_axes=(0, 0, 0, 0, None, None))(
-        objects.shape, objects.size, objects.pos, objects.quat, o, d)
-    t_obj = jnp.where(objects.exists, t_obj, jnp.inf)
-    k = jnp.argmin(t_obj)
+    """Ray-cast one ray against the table plane and all existing objects: (t, seg, rgb).
+
+    The objects are visited one at a time, keeping the nearest hit so far (a z-buffer over
+    objects): the batch holds a few numbers per ray, not per ray and object, which is what
+    lets thousands of scenes render in one batch."""
+    def nearest(near, k):
+        t_near, n_near, k_near = near
+        t_k, n_k = ray_primitive(objects.shape[k], objects.size[k], objects.pos[k], objects.quat[k], o, d)
+        nearer = objects.exists[k] & (t_k < t_near)  # strict: on a tie the lower slot stays, as argmin would keep it
+        return (jnp.where(nearer, t_k, t_near), jnp.where(nearer, n_k, n_near), jnp.where(nearer, k, k_near)), None
+
+    (t_near, n_near, k_near), _ = jax.lax.scan(nearest, (jnp.inf, jnp.zeros(3), 0), jnp.arange(objects.shape.shape[0]))
     tz = jnp.where(d[2] < -1e-9, (table_z - o[2]) / jnp.where(d[2] < -1e-9, d[2], -1.0), jnp.inf)
     tz = jnp.where(tz > 1e-6, tz, jnp.inf)
-    obj_first = t_obj[k] < tz
-    t = jnp.minimum(t_obj[k], tz)
+    obj_first = t_near < tz
+    t = jnp.minimum(t_near, tz)
     hit = jnp.isfinite(t)
-    seg = jnp.where(~hit, BACKGROUND, jnp.where(obj_first, OBJECT0 + k, TABLE))
-    normal = jnp.where(obj_first, n_obj[k], jnp.array([0.0, 0.0, 1.0]))
-    base = jnp.where(obj_first, objects.colour[k], _checker(o + jnp.where(hit, t, 0.0) * d))
+    seg = jnp.where(~hit, BACKGROUND, jnp.where(obj_first, OBJECT0 + k_near, TABLE))
+    normal = jnp.where(obj_first, n_near, jnp.array([0.0, 0.0, 1.0]))
+    base = jnp.where(obj_first, objects.colour[k_near], _checker(o + jnp.where(hit, t, 0.0) * d))
     shade = 0.35 + 0.65 * jnp.maximum(jnp.dot(normal, _LIGHT), 0.0)
     rgb = jnp.where(hit, base * shade, _SKY)
     return jnp.where(hit, t, 0.0), seg, rgb
