@@ -156,7 +156,8 @@ long-parts)
   ;;
 tabletop)
   # the 36x36x6 table took 3.7 s a run on an H200 (2026-12-24): the 256x256x6 one (50x the pushes) gets one timed run;
-  # 4096 labelled scenes in one batch asked for 82 GiB (H100, 2026-12-24), so the scenes go 1024 a batch
+  # 4096 labelled scenes in one batch asked for 82 GiB (H100, 2026-12-24) with the renderer of before b406356 (38 MB
+  # of scratch a scene on the CPU, 1.9 MB since); SCENE_BATCH may list several, e.g. "4096 16384" (a row each)
   # SOLVERS: MJX solver caps, MuJoCo's 100/50 first (8/8 keeps the table within 0.07 of a cell's sigma on the CPU)
   timeout ${TABLE_S:-200} python3 benchmarks/tabletop/likelihood_table.py --grids ${GRIDS:-36 256} --repeats ${REPEATS:-1} --profile ${TABLE_PROFILE:-} \
     --cpu-sims 4000 --solvers ${SOLVERS:-100/50 8/8} 2>&1 | log
