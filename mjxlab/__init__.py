@@ -52,5 +52,31 @@ def _constants_as_arguments() -> None:
             pass
 
 
+def _xla_cholesky_on_cpu() -> None:
+    """MJXLAB_CPU_CHOLESKY=xla: XLA's own Cholesky on the CPU instead of LAPACK's potrf.
+
+    Why: jaxlib 0.10's batched LAPACK Cholesky splits its batch over XLA's CPU thread pool and
+    waits for the parts from a thread of that same pool. Two such factorisations at once on a
+    2-core machine (a pool of two) wait for each other forever: seen as a silent hang of the
+    tabletop settle (MJX's solver factorises a 48x48 matrix per scene of 8 objects) at 16 scenes
+    a batch, 2 runs of 7 (the whole labeller: 6 of 6). jaxlib 0.11 is said to run the batch
+    inline. XLA's kernel never waits on the pool; it made that settle 2-3x slower on 2 cores,
+    which is why it is not the default (docs/performance.md).
+    """
+    choice = _os.environ.get("MJXLAB_CPU_CHOLESKY", "lapack")
+    if choice == "lapack":
+        return
+    if choice != "xla":
+        raise ValueError(f"MJXLAB_CPU_CHOLESKY={choice!r}: use 'lapack' (the default) or 'xla'")
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.lax import linalg
+        mlir.register_lowering(linalg.cholesky_p, linalg._cholesky_lowering, platform="cpu")
+    except (ImportError, AttributeError) as e:
+        raise RuntimeError(f"MJXLAB_CPU_CHOLESKY=xla: this jax ({e}) does not expose its Cholesky lowering; "
+                           "unset the variable (jaxlib >= 0.11 does not need it)") from e
+
+
 _plain_xla_kernels_on_cpu()
 _constants_as_arguments()
+_xla_cholesky_on_cpu()

@@ -43,3 +43,32 @@ def test_the_users_choice_of_constant_handling_stays(monkeypatch):
     monkeypatch.setenv("JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS", "0")
     mjxlab._constants_as_arguments()
     assert os.environ["JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS"] == "0"
+
+
+CHOLESKY = """
+import numpy as np, mjxlab, jax, jax.numpy as jnp
+a = np.random.default_rng(0).normal(size=(16, 48, 48)).astype(np.float32)
+a = a @ a.transpose(0, 2, 1) + 48 * np.eye(48, dtype=np.float32)
+f = jax.jit(jnp.linalg.cholesky)
+print("lapack" if "potrf" in f.lower(a).compile().as_text() else "xla")
+print(float(np.abs(np.asarray(f(a)) - np.linalg.cholesky(a.astype(np.float64))).max()))
+"""
+
+
+@pytest.mark.parametrize("choice", [None, "xla", "cuSolver"])
+def test_the_cpu_cholesky_is_lapack_unless_xla_is_asked_for(choice):
+    """MJXLAB_CPU_CHOLESKY=xla: the way round jaxlib 0.10's LAPACK Cholesky hang on 2 cores."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "MJXLAB_CPU_CHOLESKY"}
+    if choice:
+        env["MJXLAB_CPU_CHOLESKY"] = choice
+    out = subprocess.run([sys.executable, "-c", CHOLESKY], env={**env, "JAX_PLATFORMS": "cpu"}, capture_output=True, text=True)
+    if choice == "cuSolver":
+        assert out.returncode != 0 and "MJXLAB_CPU_CHOLESKY='cuSolver': use 'lapack' (the default) or 'xla'" in out.stderr
+        return
+    assert out.returncode == 0, out.stderr
+    kernel, error = out.stdout.split()
+    assert kernel == (choice or "lapack")
+    assert float(error) < 1e-3  # the same factor either way
