@@ -50,6 +50,9 @@ class PhaseConfig:
 @dataclass(frozen=True)
 class TrainConfig:
     batch_size: int = 32  # scenes per step (all phases: the scene sampler compiles once)
+    # 0: fresh scenes each step; N (a multiple of batch_size): N scenes labelled in one batch, each
+    # served once (a labelled batch costs the settle's MJX steps almost whatever its size)
+    scene_pool: int = 0
     seed: int = 0
     # PRNG implementation of every key in the job. Why rbg: XLA:CPU spends ~7 s compiling one
     # rank-4 threefry draw (a conv kernel init) and seconds per vmapped draw; rbg draws compile in

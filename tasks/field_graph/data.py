@@ -24,6 +24,7 @@ import functools
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mjxlab.config import ConfigError
 from mjxlab.tasks.tabletop import materials as mat_lib
@@ -113,6 +114,38 @@ def make_sampler(cfg: SceneDataConfig, batch_size: int):
     batch size, so every phase, the evaluation and the tests in one process share a compilation)."""
     label = jax.vmap(make_label_fn(cfg))
     return jax.jit(lambda key: label(jax.random.split(key, batch_size)))
+
+
+def make_step_sampler(cfg: SceneDataConfig, batch_size: int, pool: int = 0):
+    """(data_key, step) -> the SceneBatch of training step `step`.
+
+    pool = 0: fresh scenes each step. pool = N (a multiple of batch_size): N scenes labelled in
+    one batch and served batch_size at a time, each once, then N new ones. Why: a labelled batch
+    costs the settle's sequence of MJX steps almost whatever its size, so one large batch serves
+    many steps for the price of one. The step alone names its scenes, so a resumed run draws the
+    same ones."""
+    if pool == 0:
+        sample = make_sampler(cfg, batch_size)
+        return lambda data_key, step: sample(jax.random.fold_in(data_key, step))
+    if pool < batch_size or pool % batch_size:
+        raise ConfigError(f"train.scene_pool={pool}: use 0 (fresh scenes each step) or a multiple of "
+                          f"train.batch_size ({batch_size}), e.g. {batch_size * 32}")
+    label_pool = make_sampler(cfg, pool)
+    steps_per_pool = pool // batch_size
+    held = {}  # the current pool: {(data_key, index): SceneBatch}
+
+    def sample(data_key, step):
+        index, offset = divmod(int(step), steps_per_pool)
+        tag = (np.asarray(jax.random.key_data(data_key)).tobytes(), index)
+        if tag not in held:
+            held.clear()
+            held[tag] = label_pool(jax.random.fold_in(jax.random.fold_in(data_key, POOL_KEY), index))
+        return jax.tree.map(lambda x: x[offset * batch_size:(offset + 1) * batch_size], held[tag])
+
+    return sample
+
+
+POOL_KEY = 0x9001  # folds the pool keys away from the fresh-scene keys of the same step numbers
 
 
 # ----------------------------------------------------------------------------- physics labels

@@ -15,7 +15,8 @@ Schedules (config `schedule`):
   Its total number of optimiser steps (and scenes) equals the staged schedule's.
 * `both`: staged, then end_to_end from the same initial parameters, in one run directory.
 
-Every step draws fresh scenes (data.make_sampler: one jitted, vmapped labeller). Each phase is
+Every step draws fresh scenes (data.make_sampler: one jitted, vmapped labeller), or
+`train.scene_pool` of them labelled at once and served a batch at a time (data.make_step_sampler). Each phase is
 one call of the host loop (`mjxlab.run.loop.run_loop`): chunks of `log_every` optimiser steps,
 rows `<phase>/<metric>` counted in optimiser steps over all phases, held-out evaluations
 (`<phase>/eval/<metric>`) every `eval_every` steps and at the end of the phase, checkpoints in
@@ -119,7 +120,7 @@ def phase_trainable(spec: PhaseSpec, base: int, learner: Learner, update: Callab
         step = int(state.step)  # one read per chunk
         metrics = []
         for _ in range(min(spec.log_every, spec.end - step)):
-            state, m = update(state, sample(jax.random.fold_in(data_key, first + step)))
+            state, m = update(state, sample(data_key, first + step))
             metrics.append(m)
             step += 1
         mean = jax.tree.map(lambda *xs: jnp.mean(jnp.stack(xs)), *metrics)
@@ -155,7 +156,7 @@ def eval_metrics(summary: dict, phase: str) -> dict:
 def train_schedule(cfg: Config, schedule: str, init: dict, run: RunDir, log: PhaseLog, evaluator: Callable[[], Evaluator],
                    resume: bool, base: int) -> tuple[dict, bool]:
     """Run (or resume) every phase of one schedule: ({phase: held-out metrics}, stopped at the time limit)."""
-    sample = data_lib.make_sampler(cfg.scenes, cfg.train.batch_size)
+    sample = data_lib.make_step_sampler(cfg.scenes, cfg.train.batch_size, cfg.train.scene_pool)
     data_key = jax.random.fold_in(make_key(cfg, cfg.train.seed), 7)
     rng = jax.random.fold_in(make_key(cfg, cfg.train.seed), 11)
     params, results = init, {}
