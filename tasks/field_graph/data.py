@@ -24,7 +24,6 @@ import functools
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from mjxlab.config import ConfigError
 from mjxlab.tasks.tabletop import materials as mat_lib
@@ -116,8 +115,8 @@ def make_sampler(cfg: SceneDataConfig, batch_size: int):
     return jax.jit(lambda key: label(jax.random.split(key, batch_size)))
 
 
-def make_step_sampler(cfg: SceneDataConfig, batch_size: int, pool: int = 0):
-    """(data_key, step) -> the SceneBatch of training step `step`.
+def make_step_sampler(cfg: SceneDataConfig, batch_size: int, data_key: jax.Array, pool: int = 0):
+    """step -> the SceneBatch of training step `step`, drawn from `data_key`.
 
     pool = 0: fresh scenes each step. pool = N (a multiple of batch_size): N scenes labelled in
     one batch and served batch_size at a time, each once, then N new ones. Why: a labelled batch
@@ -126,21 +125,21 @@ def make_step_sampler(cfg: SceneDataConfig, batch_size: int, pool: int = 0):
     same ones."""
     if pool == 0:
         sample = make_sampler(cfg, batch_size)
-        return lambda data_key, step: sample(jax.random.fold_in(data_key, step))
+        return lambda step: sample(jax.random.fold_in(data_key, step))
     if pool < batch_size or pool % batch_size:
         raise ConfigError(f"train.scene_pool={pool}: use 0 (fresh scenes each step) or a multiple of "
                           f"train.batch_size ({batch_size}), e.g. {batch_size * 32}")
     label_pool = make_sampler(cfg, pool)
+    pool_key = jax.random.fold_in(data_key, POOL_KEY)
     steps_per_pool = pool // batch_size
-    held = {}  # the current pool: {(data_key, index): SceneBatch}
+    held = {}  # the current pool: {its index: SceneBatch}
 
-    def sample(data_key, step):
+    def sample(step):
         index, offset = divmod(int(step), steps_per_pool)
-        tag = (np.asarray(jax.random.key_data(data_key)).tobytes(), index)
-        if tag not in held:
+        if index not in held:
             held.clear()
-            held[tag] = label_pool(jax.random.fold_in(jax.random.fold_in(data_key, POOL_KEY), index))
-        return jax.tree.map(lambda x: x[offset * batch_size:(offset + 1) * batch_size], held[tag])
+            held[index] = label_pool(jax.random.fold_in(pool_key, index))
+        return jax.tree.map(lambda x: x[offset * batch_size:(offset + 1) * batch_size], held[index])
 
     return sample
 

@@ -109,8 +109,7 @@ def phase_specs(cfg: Config, schedule: str) -> list[PhaseSpec]:
     return specs
 
 
-def phase_trainable(spec: PhaseSpec, base: int, learner: Learner, update: Callable, sample: Callable,
-                    data_key: jax.Array) -> loop_lib.Trainable:
+def phase_trainable(spec: PhaseSpec, base: int, learner: Learner, update: Callable, sample: Callable) -> loop_lib.Trainable:
     """One phase for the host loop, counted in optimiser steps over all phases (`base`: the
     schedule's first step). A chunk is `log_every` jitted sample + update steps; the sampler and
     the update stay two programs (the phases and the tests share each compiled update)."""
@@ -120,7 +119,7 @@ def phase_trainable(spec: PhaseSpec, base: int, learner: Learner, update: Callab
         step = int(state.step)  # one read per chunk
         metrics = []
         for _ in range(min(spec.log_every, spec.end - step)):
-            state, m = update(state, sample(data_key, first + step))
+            state, m = update(state, sample(first + step))
             metrics.append(m)
             step += 1
         mean = jax.tree.map(lambda *xs: jnp.mean(jnp.stack(xs)), *metrics)
@@ -156,8 +155,8 @@ def eval_metrics(summary: dict, phase: str) -> dict:
 def train_schedule(cfg: Config, schedule: str, init: dict, run: RunDir, log: PhaseLog, evaluator: Callable[[], Evaluator],
                    resume: bool, base: int) -> tuple[dict, bool]:
     """Run (or resume) every phase of one schedule: ({phase: held-out metrics}, stopped at the time limit)."""
-    sample = data_lib.make_step_sampler(cfg.scenes, cfg.train.batch_size, cfg.train.scene_pool)
     data_key = jax.random.fold_in(make_key(cfg, cfg.train.seed), 7)
+    sample = data_lib.make_step_sampler(cfg.scenes, cfg.train.batch_size, data_key, cfg.train.scene_pool)
     rng = jax.random.fold_in(make_key(cfg, cfg.train.seed), 11)
     params, results = init, {}
     learner = None
@@ -182,7 +181,7 @@ def train_schedule(cfg: Config, schedule: str, init: dict, run: RunDir, log: Pha
         def evaluate(state: Learner, chunk_index: int, name: str = spec.name) -> dict:
             return {f"{name}/eval/{k}": v for k, v in evaluator()(state.params).items()}
 
-        learner, summary = loop_lib.run_loop(phase_trainable(spec, base, learner, update, sample, data_key),
+        learner, summary = loop_lib.run_loop(phase_trainable(spec, base, learner, update, sample),
                                              phase_loop_config(cfg, spec, time_left), run, evaluate, resume=resume,
                                              meta={"schedule": schedule, "phase": spec.name})
         if "stopped_at_time_limit_s" in summary:
